@@ -1,0 +1,10 @@
+"""Recording and device readers, one module per format, all yielding :class:`DepthFrame`.
+
+Importing this package registers every built-in source.
+"""
+
+from __future__ import annotations
+
+from capture.sources.base import SOURCES, FrameSource, SourceOptions, open_source, register_source
+
+__all__ = ["SOURCES", "FrameSource", "SourceOptions", "open_source", "register_source"]

@@ -1,0 +1,11 @@
+"""Errors raised by img_core; the CLI turns each into one ``error: ...`` line."""
+
+from __future__ import annotations
+
+
+class ImgError(Exception):
+    """Base class for img_core errors."""
+
+
+class InputError(ImgError):
+    """The point cloud or reference mesh given to iMG is unusable (empty, non-finite, too small)."""
