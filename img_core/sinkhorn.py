@@ -47,7 +47,7 @@ class SinkhornConfig:
     """Final entropic blur, in squared distance of the jointly normalised sets (unit sphere)."""
     epsilon_start: float = 1.0
     """First epsilon of the cold-start scaling schedule (about the squared diameter / 4)."""
-    scaling: float = 0.1
+    scaling: float = 0.5
     """Factor between successive epsilons of the schedule, in (0, 1)."""
     stage_iterations: int = 2
     """Sinkhorn iterations at each epsilon above the final one."""
