@@ -1,0 +1,73 @@
+"""Configuration of the fine local mapping stage (iMG step 3)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from img_core.errors import InputError
+
+
+@dataclass(frozen=True)
+class FineConfig:
+    """Options of fine local mapping; every default is meant to work without per-object tuning.
+
+    Lengths given "in spacings" are multiples of the cloud's point spacing (the median distance of
+    a point to its nearest neighbour), so the defaults do not depend on the cloud's units.
+    """
+
+    tau_e: float | None = None
+    """Block fitting-error threshold in cloud units; None derives it from spacing and noise."""
+    tau_e_spacings: float = 1.0
+    """Derived tau_e: this many point spacings (the authors' clean box: 5 mm at 5 mm spacing)..."""
+    tau_e_noise: float = 2.0
+    """...plus this many times the estimated noise (robust std of residuals to local planes)."""
+    n1: int = 10
+    """Initial division: n1 blocks along the longest side of the cloud's bounding box."""
+    max_split: int = 4
+    """Largest n2 tried when splitting a failing block into n2^3 sub-blocks (the paper: no cap)."""
+    order: int = 5
+    """Order of the polynomial surface fitted to each block."""
+    frame: str = "pca"
+    """Fitting frame: "pca" (block's principal axes, height along the least one) or "world" (z)."""
+    min_fit_points: int = 6
+    """Blocks with fewer points pass the fitting test without a fit (too few to judge)."""
+    enlarge: float = 1.01
+    """Every block's sides are multiplied by this after merging, so neighbours overlap."""
+    ellipse_margin: float = 1.01
+    """The enclosing ellipse's axes are multiplied by this, so the farthest vertex is inside."""
+    min_axis_edges: float = 1.5
+    """Smallest ellipse semi-axis, in mean edge angles of the reference sphere."""
+    min_vertices_fraction: float = 0.003
+    """Local meshes with fewer vertices than this fraction of the sphere's are dropped."""
+    min_points: int = 12
+    """Local meshes whose local cloud has fewer points are dropped (over-fitting guard)."""
+    beta_3: float = 2.0
+    """Scale factor of the local mesh (in its unit-radius local frame) before it enters the MLP."""
+    alpha: float = 0.5
+    """Weight of the reference-mesh (polynomial surface) term of loss L3 in the first pass."""
+    epochs: int = 60
+    """Training epochs of the first pass (alpha as above)."""
+    epochs_second: int = 30
+    """Training epochs of the second pass (fused targets, alpha = 0)."""
+    lr: float = 1e-3
+    """Adam learning rate."""
+    residual: bool = True
+    """MLPs learn the displacement from the local mesh, not the position (faster, no fold-over)."""
+    top_k: int = 3
+    """Each vertex is the weighted mean of the outputs of its top_k highest-weight local meshes."""
+    max_rows_per_chunk: int = 40_000
+    """Padded rows (MLPs x points) trained together; bounds memory and the Adam state."""
+
+    def __post_init__(self) -> None:
+        if self.tau_e is not None and not self.tau_e > 0:
+            raise InputError(f"fine tau_e must be positive or None, got {self.tau_e}")
+        if self.frame not in ("pca", "world"):
+            raise InputError(f"fine frame must be 'pca' or 'world', got {self.frame!r}")
+        if self.n1 < 1 or self.max_split < 2 or not 1 <= self.order <= 8:
+            raise InputError("fine n1 must be >= 1, max_split >= 2 and order in 1..8")
+        if self.enlarge < 1.0 or self.ellipse_margin < 1.0:
+            raise InputError("fine enlarge and ellipse_margin must be >= 1")
+        if self.top_k < 1 or self.epochs < 0 or self.epochs_second < 0:
+            raise InputError("fine top_k must be >= 1 and epochs >= 0")
+        if self.beta_3 <= 0 or self.lr <= 0 or self.alpha < 0:
+            raise InputError("fine beta_3 and lr must be positive, alpha >= 0")

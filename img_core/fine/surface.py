@@ -1,0 +1,146 @@
+"""Polynomial height surfaces w = f(u, v) fitted to small point sets (iMG fine local mapping).
+
+A fit lives in a frame (origin, three orthonormal axes): ``"pca"`` uses the points' principal axes
+with the height along the least-variance one, ``"world"`` uses x, y -> z as in the paper. The
+fitting error is the largest height residual, the paper's E.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from img_core.errors import InputError
+
+
+def n_coefficients(order: int) -> int:
+    """Number of monomials u^i v^j with i + j <= order (21 for order 5)."""
+    return (order + 1) * (order + 2) // 2
+
+
+def order_for(n_points: int, order: int) -> int:
+    """Highest order <= ``order`` whose fit is over-determined 1.5 times; 0 if none (too few).
+
+    Fewer points than coefficients would make least squares interpolate them and report E = 0;
+    lowering the order keeps E meaningful for small blocks.
+    """
+    for d in range(order, 0, -1):
+        if 1.5 * n_coefficients(d) <= n_points:
+            return d
+    return 0
+
+
+def _exponents(order: int) -> np.ndarray:
+    return np.array([(i - j, j) for i in range(order + 1) for j in range(i + 1)], dtype=np.int64)
+
+
+def design_matrix(uv: np.ndarray, order: int) -> np.ndarray:
+    """Monomials of ``uv: (N, 2)`` up to ``order``: (N, n_coefficients(order))."""
+    e = _exponents(order)
+    return uv[:, None, 0] ** e[None, :, 0] * uv[:, None, 1] ** e[None, :, 1]
+
+
+@dataclass(frozen=True)
+class SurfaceFit:
+    """A fitted height surface; ``axes`` rows are (u, v, w) directions in world coordinates."""
+
+    origin: np.ndarray
+    """(3,) float64 frame origin (the points' mean)."""
+    axes: np.ndarray
+    """(3, 3) float64 orthonormal rows u, v, w."""
+    scale: float
+    """u and v are divided by this before the polynomial (conditioning)."""
+    order: int
+    """Polynomial order actually used (0: the constant mean height)."""
+    coeffs: np.ndarray
+    """(n_coefficients(order),) float64."""
+
+    def to_local(self, points: np.ndarray) -> np.ndarray:
+        """World ``points: (N, 3)`` -> frame coordinates (N, 3) = (u, v, w)."""
+        return (np.asarray(points, np.float64) - self.origin) @ self.axes.T
+
+    def to_world(self, local: np.ndarray) -> np.ndarray:
+        """Frame coordinates ``local: (N, 3)`` -> world (N, 3)."""
+        return np.asarray(local, np.float64) @ self.axes + self.origin
+
+    def height(self, uv: np.ndarray) -> np.ndarray:
+        """Surface height at frame coordinates ``uv: (N, 2)``: (N,)."""
+        return design_matrix(np.asarray(uv, np.float64) / self.scale, self.order) @ self.coeffs
+
+    def residuals(self, points: np.ndarray) -> np.ndarray:
+        """Height residual |w - f(u, v)| of world ``points: (N, 3)``: (N,)."""
+        local = self.to_local(points)
+        return np.abs(local[:, 2] - self.height(local[:, :2]))
+
+
+def _least_squares(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """argmin |a x - b| by normal equations (u, v are scaled to [-1, 1], so they are well
+    conditioned, and this is ~10x faster than an SVD for the thousands of block fits)."""
+    ata = a.T @ a
+    ata[np.diag_indices_from(ata)] += 1e-12 * np.trace(ata) + 1e-300
+    try:
+        return np.linalg.solve(ata, a.T @ b)
+    except np.linalg.LinAlgError:
+        return np.linalg.lstsq(a, b, rcond=None)[0]
+
+
+def _frame(points: np.ndarray, frame: str) -> tuple[np.ndarray, np.ndarray]:
+    origin = points.mean(axis=0)
+    if frame == "world":
+        return origin, np.eye(3)
+    if frame != "pca":
+        raise InputError(f"surface frame must be 'pca' or 'world', got {frame!r}")
+    if len(points) < 3:
+        return origin, np.eye(3)
+    _, _, vt = np.linalg.svd(points - origin, full_matrices=False)
+    axes = vt if vt.shape[0] == 3 else np.eye(3)
+    if np.linalg.det(axes) < 0:
+        axes = axes * np.array([[1.0], [1.0], [-1.0]])
+    return origin, axes
+
+
+def fit_surface(points: np.ndarray, order: int = 5, frame: str = "pca") -> SurfaceFit:
+    """Least-squares height surface of ``points: (N, 3)``, N >= 1, order lowered for small N."""
+    p = np.asarray(points, np.float64)
+    if p.ndim != 2 or p.shape[1] != 3 or len(p) == 0:
+        raise InputError(f"surface points must be a non-empty (N, 3) array, got {p.shape}")
+    origin, axes = _frame(p, frame)
+    local = (p - origin) @ axes.T
+    scale = float(np.abs(local[:, :2]).max()) or 1.0
+    d = order_for(len(p), order)
+    a = design_matrix(local[:, :2] / scale, d)
+    coeffs = _least_squares(a, local[:, 2])
+    return SurfaceFit(origin, axes, scale, d, coeffs)
+
+
+def fitting_error(points: np.ndarray, order: int = 5, frame: str = "pca",
+                  min_points: int = 6) -> float:
+    """The paper's E: largest height residual of ``points: (N, 3)`` to their fitted surface.
+
+    Sets with fewer than ``min_points`` points are too small to judge and get E = 0.
+    """
+    if len(points) < max(min_points, 1):
+        return 0.0
+    return float(fit_surface(points, order, frame).residuals(points).max())
+
+
+def sample_surface(fit: SurfaceFit, points: np.ndarray, n: int,
+                   rng: np.random.Generator) -> np.ndarray:
+    """``n`` random points on ``fit`` over the footprint of ``points: (M, 3)``: (n, 3) world.
+
+    Candidates are drawn uniformly in the points' (u, v) bounding rectangle and the ``n`` closest
+    (in u, v) to a point are kept, so the surface is not extrapolated over holes or corners.
+    """
+    from scipy.spatial import cKDTree
+
+    local = fit.to_local(points)
+    lo, hi = local[:, :2].min(axis=0), local[:, :2].max(axis=0)
+    uv = rng.uniform(lo, hi, size=(4 * n + 16, 2))
+    d, _ = cKDTree(local[:, :2]).query(uv)
+    uv = uv[np.argsort(d, kind="stable")[:n]]
+    w = fit.height(uv)
+    lo_w, hi_w = local[:, 2].min(), local[:, 2].max()
+    margin = 0.5 * (hi_w - lo_w) + 1e-12
+    w = np.clip(w, lo_w - margin, hi_w + margin)
+    return fit.to_world(np.column_stack([uv, w]))

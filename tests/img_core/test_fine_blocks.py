@@ -1,0 +1,128 @@
+"""Block division of fine local mapping: polynomial fits, splitting, merging, enlargement."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from img_core.errors import InputError
+from img_core.fine.blocks import (
+    default_tau_e,
+    divide_into_blocks,
+    estimate_noise,
+    point_spacing,
+)
+from img_core.fine.config import FineConfig
+from img_core.fine.surface import (
+    fit_surface,
+    fitting_error,
+    n_coefficients,
+    order_for,
+    sample_surface,
+)
+
+
+def _plane(n: int, rng: np.random.Generator, tilt: bool) -> np.ndarray:
+    xy = rng.uniform(-1, 1, size=(n, 2))
+    z = 0.3 * xy[:, 0] - 0.2 * xy[:, 1] if tilt else np.zeros(n)
+    return np.column_stack([xy, z])
+
+
+def _sphere_cap(n: int, rng: np.random.Generator, half_angle: float) -> np.ndarray:
+    z = rng.uniform(np.cos(half_angle), 1.0, n)
+    phi = rng.uniform(0, 2 * np.pi, n)
+    r = np.sqrt(1 - z * z)
+    return np.column_stack([r * np.cos(phi), r * np.sin(phi), z])
+
+
+def test_quintic_surface_is_fitted_exactly_and_orders_drop_for_small_sets():
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-1, 1, size=(200, 2))
+    z = 0.1 + xy[:, 0] ** 5 - 0.5 * xy[:, 0] ** 2 * xy[:, 1] ** 3 + 0.2 * xy[:, 1]
+    pts = np.column_stack([xy, z])
+    assert n_coefficients(5) == 21
+    assert fitting_error(pts, 5, "world") < 1e-9
+    assert fitting_error(pts, 3, "world") > 1e-3
+    assert [order_for(n, 5) for n in (4, 5, 9, 15, 23, 32, 500)] == [0, 1, 2, 3, 4, 5, 5]
+    assert fitting_error(pts[:5], 5, "world", min_points=6) == 0.0
+
+
+def test_pca_frame_fits_vertical_plane_that_world_frame_cannot():
+    rng = np.random.default_rng(1)
+    p = _plane(300, rng, tilt=False)[:, [0, 2, 1]]  # the plane y = 0, a wall for z = f(x, y)
+    assert fitting_error(p, 5, "pca") < 1e-9
+    assert fitting_error(p, 5, "world") > 0.5
+
+
+def test_surface_samples_lie_on_the_fit_within_the_footprint():
+    rng = np.random.default_rng(2)
+    p = _sphere_cap(400, rng, 0.6)
+    fit = fit_surface(p, 5, "pca")
+    s = sample_surface(fit, p, 150, rng)
+    assert s.shape == (150, 3)
+    assert np.abs(np.linalg.norm(s, axis=1) - 1).max() < 5e-3
+    assert np.arccos(s[:, 2].min()) < 0.65
+
+
+@pytest.mark.parametrize("frame", ["pca", "world"])
+def test_a_plane_needs_one_block(frame):
+    rng = np.random.default_rng(3)
+    p = _plane(2000, rng, tilt=False)
+    blocks = divide_into_blocks(p, tau_e=1e-4, config=FineConfig(frame=frame))
+    assert blocks.count == 1
+    assert set(blocks.members(0).tolist()) == set(range(len(p)))
+
+
+def test_a_tilted_plane_needs_one_block_in_the_pca_frame():
+    rng = np.random.default_rng(4)
+    blocks = divide_into_blocks(_plane(2000, rng, tilt=True), 1e-4, FineConfig(frame="pca"))
+    assert blocks.count == 1
+
+
+def test_a_sphere_cap_needs_more_blocks_as_tau_shrinks():
+    rng = np.random.default_rng(5)
+    p = _sphere_cap(2500, rng, 1.2)
+    counts = [divide_into_blocks(p, tau, FineConfig()).count for tau in (0.05, 3e-3, 2e-4)]
+    assert counts[0] == 1
+    assert counts[0] < counts[1] < counts[2]
+
+
+def test_blocks_pass_the_threshold_cover_every_point_and_overlap():
+    rng = np.random.default_rng(6)
+    p = _sphere_cap(2500, rng, 1.2)
+    cfg = FineConfig(max_split=6)
+    tau = 2e-3
+    b = divide_into_blocks(p, tau, cfg)
+    assert (b.errors <= tau).all()
+    for k in range(b.count):  # the error is that of the points the block owns
+        own = np.flatnonzero(b.owner == k)
+        assert fitting_error(p[own], cfg.order, cfg.frame, cfg.min_fit_points) <= tau
+        assert set(own.tolist()) <= set(b.members(k).tolist())
+    sizes = np.diff(b.member_ptr)
+    assert sizes.sum() > len(p)  # enlarged blocks overlap
+    inside = np.all((p[:, None] >= b.mins[None]) & (p[:, None] <= b.maxs[None]), axis=2)
+    assert inside[np.arange(len(p)), b.owner].all()
+
+
+def test_tau_e_default_follows_spacing_and_noise():
+    rng = np.random.default_rng(7)
+    p = _plane(3000, rng, tilt=True)
+    h = point_spacing(p)
+    assert 0.01 < h < 0.04
+    assert estimate_noise(p) < 1e-9
+    assert default_tau_e(p, FineConfig()) == pytest.approx(h)
+    noisy = p + rng.normal(0, 0.01, p.shape) * np.array([0, 0, 1])
+    assert 0.005 < estimate_noise(noisy) < 0.015
+    assert default_tau_e(noisy, FineConfig()) > default_tau_e(p, FineConfig()) + 0.01
+    assert default_tau_e(p, FineConfig(tau_e=0.5)) == 0.5
+    scaled = default_tau_e(p * 100, FineConfig())
+    assert scaled == pytest.approx(100 * default_tau_e(p, FineConfig()))
+
+
+def test_bad_inputs_raise():
+    with pytest.raises(InputError, match="tau_e must be positive"):
+        divide_into_blocks(np.zeros((10, 3)), 0.0)
+    with pytest.raises(InputError, match="finite non-empty"):
+        divide_into_blocks(np.full((10, 3), np.nan), 1.0)
+    with pytest.raises(InputError, match="frame must be"):
+        FineConfig(frame="local")
