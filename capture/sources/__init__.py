@@ -5,6 +5,8 @@ Importing this package registers every built-in source.
 
 from __future__ import annotations
 
+# Built-in sources register themselves on import (order = priority in open_source).
+from capture.sources import realsense_bag, ros2_bag  # noqa: F401
 from capture.sources.base import SOURCES, FrameSource, SourceOptions, open_source, register_source
 
 __all__ = ["SOURCES", "FrameSource", "SourceOptions", "open_source", "register_source"]

@@ -1,0 +1,312 @@
+"""What ROS1 and ROS2 bag sources share: topic discovery, lazy decoding, frame assembly."""
+
+from __future__ import annotations
+
+import abc
+import logging
+from collections import deque
+from collections.abc import Iterator
+from itertools import groupby
+from pathlib import Path
+from typing import ClassVar
+
+import numpy as np
+
+from capture.errors import RecordingError
+from capture.frames import DepthFrame, Intrinsics
+from capture.sources import rosmsg
+from capture.sources.baglayout import BagLayout, Topic, find_info, find_layout
+from capture.sources.base import FrameSource
+
+log = logging.getLogger(__name__)
+
+MATCH_TOLERANCE_NS = 50_000_000
+"""Colour images and turntable angles within 50 ms of a depth image belong to it."""
+
+
+class BagSource(FrameSource):
+    """A bag read through rosbags; subclasses say how to open it and which wire format it uses."""
+
+    ros2: ClassVar[bool] = False
+    format_name: ClassVar[str] = "bag"
+
+    def __init__(self, location, options=None) -> None:
+        super().__init__(location, options)
+        self._reader = None
+        self._conns: dict[str, list] = {}
+        self.layout: BagLayout | None = None
+        self.topics: list[Topic] = []
+        self.intrinsics: Intrinsics | None = None
+        self.depth_unit: float | None = None
+        self._color_ok = False
+
+    # -- subclass hooks -------------------------------------------------------------------
+    @abc.abstractmethod
+    def _check_file(self, path: Path) -> None:
+        """Raise :class:`RecordingError` when ``path`` is plainly not this kind of bag."""
+
+    @abc.abstractmethod
+    def _make_reader(self, path: Path):
+        """A rosbags reader (not yet opened) for ``path``."""
+
+    # -- opening --------------------------------------------------------------------------
+    @property
+    def where(self) -> str:
+        return str(self.location)
+
+    def open(self) -> None:
+        if self._reader is not None:
+            return
+        path = Path(self.location)
+        if not path.exists():
+            raise RecordingError(f"recording not found: {path}")
+        self._check_file(path)
+        reader = self._make_reader(path)
+        try:
+            reader.open()
+        except Exception as err:  # rosbags raises many types for damaged files
+            raise RecordingError(
+                f"cannot read {path} as a {self.format_name} (truncated or damaged?): {err}"
+            ) from None
+        self._reader = reader
+        try:
+            self._discover()
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        if self._reader is not None:
+            reader, self._reader = self._reader, None
+            try:
+                reader.close()
+            except Exception as err:  # closing a damaged bag must not mask the real error
+                log.debug("closing %s: %s", self.location, err)
+
+    def _discover(self) -> None:
+        conns = sorted(self._reader.connections, key=lambda c: c.topic)
+        self._conns = {k: list(g) for k, g in groupby(conns, key=lambda c: c.topic)}
+        self.topics = [
+            Topic(name, cs[0].msgtype, sum(getattr(c, "msgcount", 0) for c in cs))
+            for name, cs in self._conns.items()
+        ]
+        self.layout = find_layout(
+            self.topics, self._peek, self.ros2, self.options.depth_topic, self.where
+        )
+        lay = self.layout
+        self.intrinsics = rosmsg.parse_camera_info(
+            self._first(lay.info), lay.info.msgtype, self.ros2
+        )
+        if lay.depth_unit_topic is not None and (raw := self._peek(lay.depth_unit_topic)):
+            unit = rosmsg.decode_scalar(raw, lay.depth_unit_topic.msgtype, self.ros2)
+            self.depth_unit = _float32_clean(unit)
+        elif lay.depth_encoding != "32FC1" and not lay.depth_encoding.startswith("32FC1"):
+            self.depth_unit = 0.001  # ROS convention for 16-bit depth: millimetres
+        self._color_ok = self._color_registered()
+
+    def _color_registered(self) -> bool:
+        """Colour is attached only when it is registered to depth (same size and camera)."""
+        lay = self.layout
+        if lay.color is None:
+            return False
+        info = find_info(lay.color, self.topics)
+        if info is None or info == lay.info:
+            return False
+        try:
+            color_k = rosmsg.parse_camera_info(self._first(info), info.msgtype, self.ros2)
+        except RecordingError:
+            return False
+        k = self.intrinsics
+        same = (color_k.width, color_k.height) == (k.width, k.height) and np.allclose(
+            [color_k.fx, color_k.fy, color_k.cx, color_k.cy], [k.fx, k.fy, k.cx, k.cy], rtol=1e-4
+        )
+        if not same:
+            log.info("colour topic %s is not registered to depth: not attached", lay.color.name)
+        return bool(same)
+
+    def _peek(self, topic: Topic):
+        try:
+            for _, _, raw in self._reader.messages(connections=self._conns[topic.name]):
+                return raw
+        except Exception as err:
+            raise RecordingError(f"truncated or damaged recording {self.where}: {err}") from None
+        return None
+
+    def _first(self, topic: Topic):
+        raw = self._peek(topic)
+        if raw is None:
+            raise RecordingError(f"topic {topic.name} in {self.where} has no messages")
+        return raw
+
+    # -- reading --------------------------------------------------------------------------
+    def __len__(self) -> int:
+        if self.layout is None:
+            return 0
+        n = self.layout.depth.count
+        return min(n, self.options.max_frames) if self.options.max_frames else n
+
+    def describe(self) -> dict[str, object]:
+        out = super().describe()
+        out["format"] = self.format_name
+        if self.layout is not None:
+            lay, k = self.layout, self.intrinsics
+            out.update(
+                layout=lay.kind,
+                depth_topic=lay.depth.name,
+                depth_encoding=lay.depth_encoding,
+                camera_info_topic=lay.info.name,
+                color_topic=lay.color.name if lay.color and self._color_ok else None,
+                turntable_topic=lay.angle.name if lay.angle else None,
+                depth_unit_m=self.depth_unit,
+                frame_size=f"{k.width}x{k.height}",
+                depth_frames=lay.depth.count,
+                topics=[t.name for t in self.topics],
+            )
+        return out
+
+    def frames(self) -> Iterator[DepthFrame]:
+        opened_here = self._reader is None
+        self.open()
+        try:
+            yield from self._frames()
+        finally:
+            if opened_here:
+                self.close()
+
+    def _messages(self, conns) -> Iterator[tuple[object, int, object]]:
+        it = iter(self._reader.messages(connections=conns))
+        while True:
+            try:
+                item = next(it)
+            except StopIteration:
+                return
+            except Exception as err:
+                raise RecordingError(
+                    f"truncated or damaged recording {self.where}: {err}"
+                ) from None
+            yield item
+
+    def _frames(self) -> Iterator[DepthFrame]:
+        lay = self.layout
+        conns = list(self._conns[lay.depth.name])
+        if self._color_ok:
+            conns += self._conns[lay.color.name]
+        if lay.angle is not None:
+            conns += self._conns[lay.angle.name]
+        limit = self.options.max_frames
+        colors: deque = deque(maxlen=3)
+        angles: deque = deque(maxlen=4)
+        pending: tuple[int, object] | None = None
+        state = {"first_stamp": None, "count": 0, "valid": 0}
+        for conn, t, raw in self._messages(conns):
+            if pending is not None and t > pending[0] + MATCH_TOLERANCE_NS:
+                yield self._emit(pending, colors, angles, state)
+                pending = None
+                if limit and state["count"] >= limit:
+                    return
+            if conn.topic == lay.depth.name:
+                if pending is not None:
+                    yield self._emit(pending, colors, angles, state)
+                    if limit and state["count"] >= limit:
+                        return
+                pending = (t, raw)
+            elif lay.color is not None and conn.topic == lay.color.name:
+                colors.append((t, raw))
+            else:
+                try:
+                    angles.append((t, rosmsg.decode_scalar(raw, conn.msgtype, self.ros2)))
+                except (ValueError, UnicodeDecodeError):
+                    log.warning("unreadable turntable angle on %s at %d ns", conn.topic, t)
+        if pending is not None:
+            yield self._emit(pending, colors, angles, state)
+        if state["count"] and not state["valid"]:
+            raise RecordingError(
+                f"all {state['count']} depth frames in {self.where} are invalid "
+                "(no pixel with a depth > 0)"
+            )
+
+    def _emit(self, pending, colors, angles, state) -> DepthFrame:
+        t, raw = pending
+        depth, stamp, unit_used = self._decode_depth(raw, t)
+        if state["first_stamp"] is None:
+            state["first_stamp"] = stamp
+        k = self.intrinsics
+        if (k.width, k.height) != (depth.shape[1], depth.shape[0]):
+            k = k.scaled(depth.shape[1], depth.shape[0])
+        index = state["count"]
+        state["count"] += 1
+        if np.any(depth > 0):
+            state["valid"] += 1
+        return DepthFrame(
+            depth=depth,
+            intrinsics=k,
+            timestamp=(stamp - state["first_stamp"]) * 1e-9,
+            index=index,
+            color=self._match_color(colors, t, depth.shape),
+            turntable_deg=_match_angle(angles, t),
+            meta={"topic": self.layout.depth.name, "depth_unit": unit_used, "bag_time_ns": t},
+        )
+
+    def _decode_depth(self, raw, t: int) -> tuple[np.ndarray, int, float | None]:
+        lay = self.layout
+        topic = lay.depth
+        try:
+            if topic.msgtype == rosmsg.RS_RAW_FRAME:
+                k = self.intrinsics
+                counts = np.frombuffer(raw, np.uint16, count=k.width * k.height)
+                pixels, stamp, units = counts.reshape(k.height, k.width), t, None
+            elif topic.msgtype == rosmsg.COMPRESSED:
+                msg = rosmsg.parse_compressed(raw, self.ros2)
+                pixels, stamp, units = rosmsg.decode_compressed(msg), msg.stamp_ns, None
+            else:
+                msg = rosmsg.parse_image(raw, self.ros2)
+                pixels, stamp, units = rosmsg.image_array(msg), msg.stamp_ns, msg.depth_units
+        except (ValueError, OSError) as err:
+            raise RecordingError(
+                f"unreadable depth message on {topic.name} at {t} ns in {self.where}: {err}"
+            ) from None
+        if pixels.ndim != 2:
+            raise RecordingError(f"depth topic {topic.name} holds {pixels.shape} images, not HxW")
+        unit = _float32_clean(units) if units else self.depth_unit
+        if pixels.dtype == np.uint16 and unit is None:
+            unit = 0.001
+        return rosmsg.depth_metres(pixels, unit or 1.0), stamp or t, unit
+
+    def _match_color(self, colors, t: int, shape) -> np.ndarray | None:
+        if not colors:
+            return None
+        tc, raw = min(colors, key=lambda c: abs(c[0] - t))
+        if abs(tc - t) > MATCH_TOLERANCE_NS:
+            return None
+        try:
+            if self.layout.color.msgtype == rosmsg.COMPRESSED:
+                rgb = rosmsg.decode_compressed(rosmsg.parse_compressed(raw, self.ros2))
+            else:
+                msg = rosmsg.parse_image(raw, self.ros2)
+                rgb = rosmsg.color_rgb(rosmsg.image_array(msg), msg.encoding)
+        except (ValueError, OSError, KeyError) as err:
+            log.warning("unreadable colour image at %d ns: %s", tc, err)
+            return None
+        return rgb if rgb.shape[:2] == tuple(shape) else None
+
+
+def _match_angle(angles, t: int) -> float | None:
+    """Turntable angle at bag time ``t``: interpolated between neighbours, else the nearest."""
+    if not angles:
+        return None
+    before = [a for a in angles if a[0] <= t]
+    after = [a for a in angles if a[0] >= t]
+    if before and after:
+        (t0, a0), (t1, a1) = before[-1], after[0]
+        if t1 == t0:
+            return float(a0)
+        if t1 - t0 <= 1_000_000_000:
+            delta = (a1 - a0 + 180.0) % 360.0 - 180.0  # shortest way round
+            return float((a0 + delta * (t - t0) / (t1 - t0)) % 360.0)
+    tn, an = min(angles, key=lambda a: abs(a[0] - t))
+    return float(an) if abs(tn - t) <= MATCH_TOLERANCE_NS else None
+
+
+def _float32_clean(value: float) -> float:
+    """A float32-stored scale as the decimal it was meant to be (9.9999997e-05 -> 0.0001)."""
+    return float(f"{value:.7g}")
