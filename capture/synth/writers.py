@@ -50,6 +50,7 @@ DEPTH_STREAM, COLOR_STREAM = f"{DEPTH_SENSOR}/Depth_0", f"{COLOR_SENSOR}/Color_0
 GENERIC_DEPTH, GENERIC_ALIGNED = "/camera/depth/image_rect_raw", "/camera/aligned_depth_to_color"
 GENERIC_COLOR = "/camera/color/image_raw"
 FILE_VERSION = 4
+_NO_HASH = "RIHS01_" + "0" * 64
 STATIC_NS = 1
 """Bag time of the static info messages: librealsense's ``TIME_MIN`` (ROS time 0 is invalid)."""
 
@@ -140,7 +141,12 @@ class BagSink:
         """Write already serialised ``data`` on ``topic`` at bag time ``t_ns``."""
         conn = self._conns.get(topic)
         if conn is None:
-            conn = self._writer.add_connection(topic, msgtype, typestore=self.store)
+            if msgtype in self.store.types:
+                conn = self._writer.add_connection(topic, msgtype, typestore=self.store)
+            elif self.ros2:  # an untyped payload, as librealsense's ROS2 recorder writes
+                conn = self._writer.add_connection(topic, msgtype, msgdef="", rihs01=_NO_HASH)
+            else:
+                conn = self._writer.add_connection(topic, msgtype, msgdef="", md5sum="*")
             self._conns[topic] = conn
         self._writer.write(conn, int(t_ns), data)
 

@@ -175,3 +175,33 @@ def test_max_frames_and_lazy_reading(tmp_path, frames):
     assert first.index == 0 and source.layout is not None
     assert len(list(it)) == 3
     assert source._reader is None
+
+
+def test_librealsense_native_ros2_raw_frames(tmp_path, frames):
+    """librealsense's own ROS2 recorder: untyped pixels, ``key=value`` strings for the rest."""
+    sink = BagSink(tmp_path / "native.db3")
+    stream = "/device_0/sensor_0/Depth_0"
+    k = frames[0].intrinsics
+    static = [
+        ("/file_version", "librealsense/file_version", "4"),
+        ("/device_0/sensor_0/option/Depth_Units/value", "librealsense/string", "0.000100"),
+        (f"{stream}/info", "librealsense/stream_info", "is_recommended=true;encoding=Z16;fps=4"),
+        (
+            f"{stream}/info/camera_info",
+            "librealsense/camera_info",
+            f"width={k.width};height={k.height};fx={k.fx!r};ppx={k.cx!r};fy={k.fy!r};"
+            f"ppy={k.cy!r};model=Brown Conrady;coeffs=0.000000,0.000000,0.000000,0.000000,0",
+        ),
+    ]
+    for topic, msgtype, text in static:
+        sink.write_raw(topic, msgtype, 1, text.encode())
+    for frame in frames:
+        t = 10**9 + round(frame.timestamp * 1e9)
+        sink.write_raw(f"{stream}/image/data", "librealsense/raw_frame", t,
+                       frame.meta["depth_raw"].tobytes())  # fmt: skip
+    src, read = _read(sink.close())
+    assert src.describe()["depth_unit_m"] == 0.0001
+    assert read[0].intrinsics == k
+    for a, b in zip(frames, read):
+        np.testing.assert_allclose(b.depth, a.depth, atol=1e-6)
+        assert b.timestamp == pytest.approx(a.timestamp)
