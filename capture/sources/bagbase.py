@@ -16,7 +16,7 @@ from capture.errors import RecordingError
 from capture.frames import DepthFrame, Intrinsics
 from capture.sources import rosmsg
 from capture.sources.baglayout import BagLayout, Topic, find_info, find_layout
-from capture.sources.base import FrameSource
+from capture.sources.base import FrameSource, SourceOptions
 
 log = logging.getLogger(__name__)
 
@@ -30,7 +30,7 @@ class BagSource(FrameSource):
     ros2: ClassVar[bool] = False
     format_name: ClassVar[str] = "bag"
 
-    def __init__(self, location, options=None) -> None:
+    def __init__(self, location: str | Path, options: SourceOptions | None = None) -> None:
         super().__init__(location, options)
         self._reader = None
         self._conns: dict[str, list] = {}
