@@ -8,7 +8,7 @@ setup:
 	@bash scripts/setup.sh
 
 demo: setup
-	$(VENV)/bin/img-capture --replay recordings/bunny_turntable.bag -o $(OUT)
+	$(VENV)/bin/img-capture --replay recordings/sample_turntable.bag -o $(OUT)
 
 test: setup
 	$(PY) -m ruff check capture img_core tests

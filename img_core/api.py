@@ -1,0 +1,140 @@
+"""``generate``: a point cloud in, the isomorphic mesh after each iMG step out."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from img_core.coarse_map import coarse_mapping
+from img_core.config import STAGES, ImgConfig
+from img_core.errors import InputError
+from img_core.global_map import global_mapping
+from img_core.mlp import Progress
+from img_core.normalize import Normalization, check_points, fit_normalization
+from img_core.reference import ReferenceMesh, icosphere_reference
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class StageResult:
+    """The mesh after one step: ``vertices`` (V, 3) in the input's units and frame."""
+
+    name: str
+    vertices: np.ndarray
+    seconds: float
+    loss: float
+    """Final training loss (mean matched distance, normalised units)."""
+    details: dict[str, object] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Generation:
+    """Everything ``generate`` produced; every stage's mesh shares ``faces``."""
+
+    reference: ReferenceMesh
+    normalization: Normalization
+    stages: tuple[StageResult, ...]
+
+    @property
+    def faces(self) -> np.ndarray:
+        """(F, 3) triangles of the reference mesh, shared by every output."""
+        return self.reference.faces
+
+    @property
+    def vertices(self) -> np.ndarray:
+        """(V, 3) vertices of the last stage's mesh."""
+        return self.stages[-1].vertices
+
+    def stage(self, name: str) -> StageResult:
+        for s in self.stages:
+            if s.name == name:
+                return s
+        raise KeyError(name)
+
+
+def resolve_device(device: str | torch.device = "auto") -> torch.device:
+    """``auto`` picks CUDA when available; ``cuda`` without a GPU is an error."""
+    if isinstance(device, torch.device):
+        return device
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise InputError("--device cuda requested but torch sees no CUDA device")
+    if device not in ("cpu", "cuda"):
+        raise InputError(f"device must be auto, cpu or cuda, got {device!r}")
+    return torch.device(device)
+
+
+def check_stages(stages: Sequence[str]) -> tuple[str, ...]:
+    """Stages must be a prefix of global, coarse, fine (each step needs the previous one)."""
+    names = tuple(s.strip() for s in stages if s.strip())
+    if not names or names != STAGES[: len(names)]:
+        raise InputError(
+            f"stages must be a prefix of {','.join(STAGES)}, got {','.join(names) or '(none)'}"
+        )
+    return names
+
+
+def generate(
+    points: np.ndarray,
+    reference: ReferenceMesh | None = None,
+    stages: Sequence[str] = STAGES,
+    config: ImgConfig | None = None,
+    seed: int = 0,
+    device: str | torch.device = "auto",
+    progress: Progress | None = None,
+) -> Generation:
+    """Deform ``reference`` (default: 2,562-vertex icosphere) onto ``points`` (N, 3).
+
+    Returns the mesh after each requested stage, in the units and frame of ``points``. The same
+    seed on the same machine and device gives the same mesh.
+    """
+    cfg = config or ImgConfig()
+    names = check_stages(stages)
+    pts = check_points(points)
+    ref = reference or icosphere_reference(2562, cfg.tau_a)
+    dev = resolve_device(device)
+    norm = fit_normalization(pts)
+    p = norm.apply(pts)
+    gen = torch.Generator().manual_seed(int(seed))
+    rng = np.random.default_rng(int(seed))
+    results: list[StageResult] = []
+
+    t0 = time.perf_counter()
+    g = global_mapping(p, ref, cfg.global_map, cfg.sinkhorn, gen, dev, progress)
+    results.append(
+        StageResult(
+            "global", norm.invert(g.vertices), time.perf_counter() - t0, g.loss,
+            {"restarts": g.restarts, "normal_agreement": g.normal_agreement},
+        )
+    )
+    current = g.vertices
+    if "coarse" in names:
+        t0 = time.perf_counter()
+        c = coarse_mapping(p, ref, current, cfg.coarse, cfg.sinkhorn, gen, rng, dev, progress)
+        results.append(
+            StageResult(
+                "coarse", norm.invert(c.vertices), time.perf_counter() - t0, c.loss,
+                {"local_meshes_trained": c.trained},
+            )
+        )
+        current = c.vertices
+    if "fine" in names:
+        from img_core.fine.stage import fine_mapping
+
+        t0 = time.perf_counter()
+        f = fine_mapping(p, ref, current, cfg.fine, cfg.sinkhorn, gen, dev, progress)
+        results.append(
+            StageResult(
+                "fine", norm.invert(f.vertices), time.perf_counter() - t0,
+                float(getattr(f, "loss", float("nan"))),
+                {"tau_e": f.tau_e, "blocks": f.n_blocks, "local_meshes": f.n_local},
+            )
+        )
+    return Generation(reference=ref, normalization=norm, stages=tuple(results))

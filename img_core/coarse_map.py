@@ -1,0 +1,175 @@
+"""Step 2, coarse local mapping: 32 local MLPs refine R1 patch by patch, fused into R2."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from img_core.local_frames import LocalFrame, local_frame, weighted_fusion
+from img_core.mlp import BatchedMLP, FixedTargets, Progress, pad_sets, train_fixed
+from img_core.reference import ReferenceMesh
+from img_core.sampling import lloyd_samples
+from img_core.sinkhorn import SinkhornConfig, match_batched
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class CoarseConfig:
+    """Hyperparameters of coarse local mapping."""
+
+    beta: float = 1.0
+    """beta_2: enlargement of each local mesh (about its centroid) before sampling MLP inputs."""
+    epochs: int = 150
+    """Training steps of the first pass (targets: the local cloud)."""
+    refine_epochs: int = 100
+    """Training steps of the second pass (targets: the weight-fused outputs)."""
+    lr: float = 1e-3
+    """Adam learning rate."""
+    lloyd_iterations: int = 8
+    """Lloyd relaxation iterations of the input samples."""
+    min_points: int = 8
+    """Local clouds with fewer points leave their local mesh where global mapping put it."""
+
+
+@dataclass(frozen=True)
+class CoarseResult:
+    """R2 in the normalised frame: ``vertices`` (V, 3) and the mean final loss of the local MLPs."""
+
+    vertices: np.ndarray
+    loss: float
+    trained: int
+    """Local meshes that had enough points to train."""
+
+
+@dataclass(frozen=True)
+class _Patch:
+    frame: LocalFrame
+    members: np.ndarray  # (n_v,) reference vertex ids
+    point_ids: np.ndarray  # (n,) ids into the cloud, ordered like the samples they matched
+    point_weights: np.ndarray  # (n,) fusion weight of each matched point's vertex
+    samples: np.ndarray  # (n, 3) local-frame samples on the (unenlarged) local mesh
+
+
+def split_cloud(points: np.ndarray, vertices: np.ndarray, members: tuple[np.ndarray, ...]):
+    """Local clouds: the points whose nearest vertex of ``vertices`` lies in each local mesh.
+
+    Returns (nearest vertex id per point (N,), list of point-id arrays, one per local mesh).
+    """
+    _, nearest = cKDTree(vertices).query(points)
+    owner = np.zeros((len(members), vertices.shape[0]), dtype=bool)
+    for i, m in enumerate(members):
+        owner[i, m] = True
+    return nearest, [np.flatnonzero(row[nearest]) for row in owner]
+
+
+def coarse_mapping(
+    points: np.ndarray,
+    reference: ReferenceMesh,
+    r1: np.ndarray,
+    config: CoarseConfig,
+    sinkhorn: SinkhornConfig,
+    generator: torch.Generator,
+    rng: np.random.Generator,
+    device: torch.device,
+    progress: Progress | None = None,
+) -> CoarseResult:
+    """Deform each local mesh C_i of R1 (V, 3) onto its local cloud of ``points`` (N, 3)."""
+    local = reference.coarse
+    nearest, clouds = split_cloud(points, r1, local.members)
+    weight_of = []
+    for i in range(len(local)):
+        w = np.zeros(r1.shape[0])
+        w[local.members[i]] = local.weights[i]
+        weight_of.append(w)
+
+    patches: list[_Patch] = []
+    kept: list[int] = []
+    for i, ids in enumerate(clouds):
+        if ids.shape[0] < config.min_points:
+            continue
+        members = local.members[i]
+        frame = local_frame(r1[members])
+        faces = local.faces_of(i, reference.faces)
+        samples = lloyd_samples(
+            frame.to_local(r1[members]), faces, ids.shape[0], rng, config.lloyd_iterations
+        )
+        patches.append(
+            _Patch(frame, members, ids, weight_of[i][nearest[ids]], samples)
+        )
+        kept.append(i)
+    if not patches:
+        log.warning("coarse mapping: no local cloud has %d points; R2 = R1", config.min_points)
+        return CoarseResult(vertices=r1.copy(), loss=float("nan"), trained=0)
+
+    # Fixed correspondences: each sample on C_i <-> a point of X_i (solved once, then frozen).
+    as_t = lambda a: torch.as_tensor(a, dtype=torch.float32, device=device)  # noqa: E731
+    idx = match_batched(
+        [as_t(p.samples) for p in patches],
+        [as_t(p.frame.to_local(points[p.point_ids])) for p in patches],
+        sinkhorn,
+    )
+    matched = [p.point_ids[ix.cpu().numpy()] for p, ix in zip(patches, idx)]
+    weights = [p.point_weights[np.searchsorted(p.point_ids, m)] for p, m in zip(patches, matched)]
+
+    inputs, mask = pad_sets([as_t(config.beta * p.samples) for p in patches])
+    counts = mask.sum(dim=1, keepdim=True).clamp(min=1)
+    loss_w = mask / counts
+
+    def targets_from(positions: np.ndarray) -> torch.Tensor:
+        t, _ = pad_sets([as_t(p.frame.to_local(positions[m])) for p, m in zip(patches, matched)])
+        return t
+
+    model = BatchedMLP(len(patches), generator=generator, device=device)
+    train_fixed(
+        model, FixedTargets(inputs, targets_from(points), loss_w), config.epochs, config.lr,
+        progress, "coarse",
+    )
+    # Second pass: targets are the weighted fusion of all MLPs' outputs for each point.
+    with torch.no_grad():
+        out = model(inputs).double().cpu().numpy()
+    rows = [(m, p.frame.to_global(out[b, : len(m)]), w)
+            for b, (p, m, w) in enumerate(zip(patches, matched, weights))]
+    fused_points = weighted_fusion(
+        points.shape[0],
+        np.concatenate([r[0] for r in rows]),
+        np.concatenate([r[1] for r in rows]),
+        np.concatenate([r[2] for r in rows]),
+        points,
+    )
+    final = train_fixed(
+        model, FixedTargets(inputs, targets_from(fused_points), loss_w), config.refine_epochs,
+        config.lr, progress, "coarse (fused targets)",
+    )
+    vertices = _fuse_vertices(model, patches, kept, reference, r1, config.beta, as_t)
+    return CoarseResult(vertices=vertices, loss=float(final.mean()), trained=len(patches))
+
+
+def _fuse_vertices(model, patches, kept, reference, r1, beta, as_t) -> np.ndarray:
+    """R2: each vertex is the w_i-weighted mean of the outputs of the local MLPs containing it.
+
+    Local meshes that were not trained contribute their R1 position with their weight, so the
+    blend stays continuous where a part of the object is missing from the cloud.
+    """
+    local = reference.coarse
+    vin, _ = pad_sets([as_t(beta * p.frame.to_local(r1[p.members])) for p in patches])
+    with torch.no_grad():
+        out = model(vin).double().cpu().numpy()
+    ids, vals, ws = [], [], []
+    trained = set(kept)
+    for b, (p, i) in enumerate(zip(patches, kept)):
+        ids.append(p.members)
+        vals.append(p.frame.to_global(out[b, : len(p.members)]))
+        ws.append(local.weights[i])
+    for i in range(len(local)):
+        if i not in trained:
+            ids.append(local.members[i])
+            vals.append(r1[local.members[i]])
+            ws.append(local.weights[i])
+    return weighted_fusion(
+        r1.shape[0], np.concatenate(ids), np.concatenate(vals), np.concatenate(ws), r1
+    )

@@ -1,0 +1,40 @@
+"""All iMG hyperparameters, one dataclass per stage, composed into :class:`ImgConfig`."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from img_core.coarse_map import CoarseConfig
+from img_core.fine.config import FineConfig
+from img_core.global_map import GlobalConfig
+from img_core.reference import TAU_A
+from img_core.sinkhorn import SinkhornConfig
+
+STAGES = ("global", "coarse", "fine")
+"""The iMG steps, in the order they run."""
+
+
+@dataclass(frozen=True)
+class ImgConfig:
+    """Every option of iMG; the defaults work without per-object tuning."""
+
+    global_map: GlobalConfig = field(default_factory=GlobalConfig)
+    """Step 1 (global mapping)."""
+    coarse: CoarseConfig = field(default_factory=CoarseConfig)
+    """Step 2 (coarse local mapping)."""
+    fine: FineConfig = field(default_factory=FineConfig)
+    """Step 3 (fine local mapping)."""
+    sinkhorn: SinkhornConfig = field(default_factory=SinkhornConfig)
+    """Correspondence solver shared by all steps."""
+    tau_a: float = TAU_A
+    """Angular radius (rad) of the 32 coarse local meshes."""
+
+
+__all__ = [
+    "STAGES",
+    "CoarseConfig",
+    "FineConfig",
+    "GlobalConfig",
+    "ImgConfig",
+    "SinkhornConfig",
+]

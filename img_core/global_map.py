@@ -1,0 +1,158 @@
+"""Step 1, global mapping: one MLP maps the beta_1-enlarged sphere onto the cloud, giving R1."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from img_core.mlp import BatchedMLP, Progress
+from img_core.reference import ReferenceMesh
+from img_core.sampling import fibonacci_sphere
+from img_core.sinkhorn import SinkhornConfig, SinkhornState, match
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class GlobalConfig:
+    """Hyperparameters of global mapping."""
+
+    beta: float = 2.0
+    """beta_1: radius of the sphere the training samples lie on (the cloud is inside radius 1)."""
+    epochs: int = 400
+    """Training steps; the Sinkhorn matching is solved again after every step."""
+    lr: float = 1e-3
+    """Adam learning rate."""
+    lr_final: float = 1e-4
+    """Learning rate reached by cosine decay at the last step."""
+    check_epochs: int = 40
+    """Steps after which the normal check runs (and at the end)."""
+    max_restarts: int = 3
+    """Re-initialisations allowed when the normal check fails."""
+
+
+@dataclass(frozen=True)
+class GlobalResult:
+    """R1 in the normalised frame: ``vertices`` (V, 3), the final loss and the restarts used."""
+
+    vertices: np.ndarray
+    loss: float
+    restarts: int
+    normal_agreement: float
+    losses: tuple[float, ...]
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V, 3) area-weighted unit vertex normals of a triangle mesh."""
+    tri = vertices[faces]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    vn = np.zeros_like(vertices)
+    for k in range(3):
+        np.add.at(vn, faces[:, k], fn)
+    norm = np.linalg.norm(vn, axis=1, keepdims=True)
+    return vn / np.where(norm > 0, norm, 1.0)
+
+
+def normal_agreement(before: np.ndarray, after: np.ndarray, faces: np.ndarray) -> float:
+    """Mean dot product of vertex normals before and after mapping (<= 0: flipped or twisted)."""
+    return float(np.mean(np.sum(vertex_normals(before, faces) * vertex_normals(after, faces), 1)))
+
+
+def _map_vertices(model: BatchedMLP, inputs: np.ndarray, device: torch.device) -> np.ndarray:
+    with torch.no_grad():
+        x = torch.as_tensor(inputs, dtype=torch.float32, device=device)[None]
+        return model(x)[0].double().cpu().numpy()
+
+
+def global_mapping(
+    points: np.ndarray,
+    reference: ReferenceMesh,
+    config: GlobalConfig,
+    sinkhorn: SinkhornConfig,
+    generator: torch.Generator,
+    device: torch.device,
+    progress: Progress | None = None,
+) -> GlobalResult:
+    """Fit f1 so that f1(beta_1 * sphere samples) matches ``points`` (N, 3), normalised frame.
+
+    Returns R1 = f1(beta_1 * V0). When the normal check fails (mean normal agreement <= 0), the
+    network is re-initialised and retrained, at most ``config.max_restarts`` times.
+    """
+    target = torch.as_tensor(points, dtype=torch.float32, device=device)
+    samples = torch.as_tensor(
+        fibonacci_sphere(len(points), config.beta), dtype=torch.float32, device=device
+    )[None]
+    ref_inputs = config.beta * reference.vertices
+    restarts = 0
+    while True:
+        model = BatchedMLP(1, generator=generator, device=device)
+        ok, loss, losses, agreement = _train(
+            model, samples, target, reference, ref_inputs, config, sinkhorn, device, progress
+        )
+        if ok or restarts >= config.max_restarts:
+            if not ok:
+                log.warning("global mapping: normals still flipped after %d restarts", restarts)
+            break
+        restarts += 1
+        log.info("global mapping: normal check failed (%.3f); restart %d", agreement, restarts)
+    vertices = _map_vertices(model, ref_inputs, device)
+    return GlobalResult(
+        vertices=vertices,
+        loss=loss,
+        restarts=restarts,
+        normal_agreement=agreement,
+        losses=tuple(losses),
+    )
+
+
+def _train(
+    model: BatchedMLP,
+    samples: torch.Tensor,
+    target: torch.Tensor,
+    reference: ReferenceMesh,
+    ref_inputs: np.ndarray,
+    config: GlobalConfig,
+    sinkhorn: SinkhornConfig,
+    device: torch.device,
+    progress: Progress | None,
+) -> tuple[bool, float, list[float], float]:
+    opt = torch.optim.Adam(model.parameters(), lr=config.lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(
+        opt, T_max=max(config.epochs, 1), eta_min=config.lr_final
+    )
+    warm: SinkhornState | None = None
+    losses: list[float] = []
+    best = (float("inf"), None)
+    agreement = 1.0
+    for epoch in range(config.epochs):
+        opt.zero_grad(set_to_none=True)
+        out = model(samples)[0]
+        m = match(out.detach(), target, sinkhorn, warm)
+        warm = m.state
+        loss = torch.linalg.vector_norm(out - target[m.index], dim=1).mean()
+        loss.backward()
+        value = float(loss.detach())
+        losses.append(value)
+        if value < best[0]:
+            best = (value, [p.detach().clone() for p in model.parameters()])
+        opt.step()
+        sched.step()
+        if progress is not None:
+            progress("global", epoch + 1, config.epochs)
+        if epoch + 1 == config.check_epochs:
+            agreement = normal_agreement(
+                reference.vertices, _map_vertices(model, ref_inputs, device), reference.faces
+            )
+            if agreement <= 0:
+                return False, value, losses, agreement
+    if best[1] is not None:
+        with torch.no_grad():
+            for p, b in zip(model.parameters(), best[1]):
+                p.copy_(b)
+    agreement = normal_agreement(
+        reference.vertices, _map_vertices(model, ref_inputs, device), reference.faces
+    )
+    return agreement > 0, best[0], losses, agreement
