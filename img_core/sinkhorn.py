@@ -28,15 +28,19 @@ from __future__ import annotations
 
 import logging
 import math
+import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
-from img_core.errors import InputError
+from img_core.errors import ImgError, InputError
 
 log = logging.getLogger(__name__)
 
-_MASKED = -1.0e5  # kernel exponent of padded entries: exp() gives exactly 0
+_MASKED = -1.0e5  # potential of padded entries: their kernel entries are negligible
+_TINY = torch.finfo(torch.float32).tiny
 
 
 @dataclass(frozen=True)
@@ -55,10 +59,22 @@ class SinkhornConfig:
     """Maximum Sinkhorn iterations at the final epsilon."""
     tolerance: float = 1e-2
     """Stop when the mean absolute row-marginal error (relative to the mass) is below this."""
+    over_relaxation: float = 1.8
+    """Over-relaxation factor in [1, 2) of the final-epsilon iterations (1 = plain Sinkhorn)."""
     one_to_one: bool = True
     """Fix up the row argmax so that no target is used twice (only possible when N <= M)."""
     normalise: bool = True
     """Centre and scale both sets jointly into the unit sphere before solving."""
+    dense_limit: int = 1_000_000
+    """Single problems with N * M above this are solved multiscale (coarse dense + sparse)."""
+    coarse_cell: float = 0.15
+    """Cell size (normalised units) of the centroids of the coarse solve of a large problem."""
+    coarse_epsilon: float = 0.02
+    """Epsilon of the coarse solve; its plan picks the sparse support."""
+    neighbours: int = 12
+    """Candidate targets kept per source (and sources per target) around the coarse plan."""
+    near_neighbours: int = 4
+    """Candidate targets kept per source (and sources per target) around the point itself."""
 
 
 @dataclass(frozen=True)
@@ -109,16 +125,17 @@ def _check_config(config: SinkhornConfig) -> None:
         raise InputError(f"SinkhornConfig.scaling must be in (0, 1), got {config.scaling}")
     if config.iterations < 1 or config.stage_iterations < 0:
         raise InputError("SinkhornConfig needs iterations >= 1 and stage_iterations >= 0")
+    if config.coarse_cell <= 0 or config.neighbours < 1 or config.near_neighbours < 0:
+        raise InputError("SinkhornConfig needs coarse_cell > 0, neighbours >= 1 and "
+                         "near_neighbours >= 0")
 
 
-def _schedule(config: SinkhornConfig) -> list[float]:
-    """Epsilons of the cold-start schedule, ending exactly at ``config.epsilon``."""
-    stages = math.ceil(
-        math.log(config.epsilon / config.epsilon_start) / math.log(config.scaling) - 1e-9
-    )
-    return [
-        max(config.epsilon_start * config.scaling**k, config.epsilon) for k in range(stages)
-    ] + [config.epsilon]
+def _schedule(start: float, end: float, scaling: float) -> list[float]:
+    """Geometric epsilons from ``start`` down to exactly ``end`` ([end] if start <= end)."""
+    if start <= end:
+        return [end]
+    stages = math.ceil(math.log(end / start) / math.log(scaling) - 1e-9)
+    return [max(start * scaling**k, end) for k in range(stages)] + [end]
 
 
 def _pad(sets: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -174,49 +191,85 @@ def _solve(
     y: torch.Tensor,
     mx: torch.Tensor,
     my: torch.Tensor,
-    g0: torch.Tensor | None,
+    g: torch.Tensor,
+    epsilons: list[float],
     config: SinkhornConfig,
-) -> tuple[torch.Tensor, torch.Tensor, float, int]:
-    """Balanced Sinkhorn on normalised padded sets.
+    masses: tuple[torch.Tensor, torch.Tensor] | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """Balanced dense Sinkhorn on normalised padded sets, one kernel per epsilon stage.
 
     Args:
         x: (B, N, 3) float32 sources, y: (B, M, 3) float32 targets (padded entries arbitrary).
         mx: (B, N) bool valid sources, my: (B, M) bool valid targets.
-        g0: (B, M) warm-start target potential, or None for a cold start.
+        g: (B, M) initial target potential (zeros for a cold start).
+        epsilons: the stages; all but the last run ``config.stage_iterations`` iterations.
+        masses: (B, N), (B, M) point masses, equal totals per problem; default 1 per source.
 
     Returns:
-        f (B, N), g (B, M) potentials (0 at padded entries), final epsilon, iterations run.
+        f (B, N), g (B, M) potentials (0 at padded entries), iterations run.
     """
-    a = mx.float()
-    b = my.float() * (mx.sum(1, keepdim=True) / my.sum(1, keepdim=True).clamp_min(1))
-    # Padded entries get a hugely negative potential so that their kernel entries are 0.
+    if masses is None:
+        a = mx.float()
+        b = my.float() * (mx.sum(1, keepdim=True) / my.sum(1, keepdim=True).clamp_min(1))
+    else:
+        a, b = masses
+    # Padded entries get a hugely negative potential so that their kernel entries vanish.
     pad_f = torch.where(mx, 0.0, _MASKED)
     pad_g = torch.where(my, 0.0, _MASKED)
-    f = torch.zeros_like(a)
-    g = torch.zeros_like(b) if g0 is None else torch.where(my, g0, 0.0)
-    epsilons = [config.epsilon] if g0 is not None else _schedule(config)
+    g = torch.where(my, g, 0.0)
+    # f starts as the hard c-transform of g so that every kernel row peaks at exp(0) = 1:
+    # with f = 0 a warm g would push whole rows outside the clamped exponent range.
+    f = torch.where(mx, -_scores(x, y, g, my, None).amax(2) + x.square().sum(2), 0.0)
     buffer = None
     iterations = 0
-    tiny = torch.finfo(torch.float32).tiny
     for stage, eps in enumerate(epsilons):
         last = stage == len(epsilons) - 1
         kernel = _kernel(x, y, f + pad_f * eps, g + pad_g * eps, eps, buffer)
         buffer = kernel
-        v = torch.ones_like(b)
-        u = torch.ones_like(a)
-        for it in range(config.iterations if last else config.stage_iterations):
-            kv = torch.bmm(kernel, v[..., None])[..., 0]
-            if last and it > 0:
-                err = ((u * kv - a).abs().sum(1) / a.sum(1)).max()
-                if float(err) < config.tolerance:
-                    break
-            u = a / kv.clamp_min(tiny)
-            ktu = torch.bmm(kernel.transpose(1, 2), u[..., None])[..., 0]
-            v = b / ktu.clamp_min(tiny)
-            iterations += 1
-        f = torch.where(mx, f + eps * u.clamp_min(tiny).log(), 0.0)
-        g = torch.where(my, g + eps * v.clamp_min(tiny).log(), 0.0)
-    return f, g, epsilons[-1], iterations
+        u, v, done = _iterate(
+            lambda w, k=kernel: torch.bmm(k, w[..., None])[..., 0],
+            lambda w, k=kernel: torch.bmm(k.transpose(1, 2), w[..., None])[..., 0],
+            a, b, config.iterations if last else config.stage_iterations,
+            config.tolerance if last else None, config.over_relaxation if last else 1.0,
+        )
+        iterations += done
+        f = torch.where(mx, f + eps * u.clamp_min(_TINY).log(), 0.0)
+        g = torch.where(my, g + eps * v.clamp_min(_TINY).log(), 0.0)
+    return f, g, iterations
+
+
+def _iterate(
+    kmv: Callable[[torch.Tensor], torch.Tensor],
+    ktmv: Callable[[torch.Tensor], torch.Tensor],
+    a: torch.Tensor,
+    b: torch.Tensor,
+    iterations: int,
+    tolerance: float | None,
+    omega: float = 1.0,
+) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """Sinkhorn scaling iterations u = a / Kv, v = b / K^T u from u = v = 1.
+
+    Stops early when the relative L1 row-marginal error (free from the next K v) is below
+    ``tolerance``. Returns u, v and the number of iterations run.
+    """
+    u = torch.ones_like(a)
+    v = torch.ones_like(b)
+    relax = relax_a = relax_b = None
+    done = 0
+    for it in range(iterations):
+        kv = kmv(v)
+        if tolerance is not None and it > 0:
+            err = ((u * kv - a).abs().sum(-1) / a.sum(-1)).max()
+            if float(err) < tolerance:
+                break
+        u_new = a / kv.clamp_min(_TINY)
+        u = u_new if relax is None else torch.where(relax_a, u_new.pow(omega) * u.pow(relax), 0.0)
+        v_new = b / ktmv(u).clamp_min(_TINY)
+        v = v_new if relax is None else torch.where(relax_b, v_new.pow(omega) * v.pow(relax), 0.0)
+        if omega != 1.0:  # over-relax from the second iteration on; zero masses stay zero
+            relax, relax_a, relax_b = 1.0 - omega, a > 0, b > 0
+        done += 1
+    return u, v, done
 
 
 def _scores(
@@ -233,8 +286,7 @@ def _assign(
     f: torch.Tensor, g: torch.Tensor, one_to_one: bool,
 ) -> torch.Tensor:
     """(B, N) int64 target index of each source: plan row argmax, then a one-to-one fix-up."""
-    batch, n, _ = x.shape
-    m = y.shape[1]
+    batch, m = x.shape[0], y.shape[1]
     best, index = _scores(x, y, g, my, None).max(2)
     fixable = one_to_one & (mx.sum(1) <= my.sum(1))
     if not bool(fixable.any()):
@@ -249,14 +301,7 @@ def _assign(
     while pending.numel() > 0:
         rounds += 1
         target = prob[pending] * m + choice[pending]
-        top = torch.full((batch * m,), -math.inf, device=x.device)
-        top.scatter_reduce_(0, target, value[pending], reduce="amax")
-        is_top = value[pending] >= top[target]
-        # Ties: the lowest pending position wins.
-        first = torch.full((batch * m,), pending.numel(), dtype=torch.long, device=x.device)
-        position = torch.arange(pending.numel(), device=x.device)
-        first.scatter_reduce_(0, target[is_top], position[is_top], reduce="amin")
-        won = position == first[target]
+        won = _winners(target, value[pending], batch * m)
         taken[target[won]] = True
         pending = pending[~won]
         if pending.numel() == 0:
@@ -277,6 +322,226 @@ def _assign(
     index = index.clone()
     index[prob, src] = choice
     return index
+
+
+@dataclass(frozen=True)
+class _Edges:
+    """Sparse support of a plan: E (source, target) pairs in row-major (CSR) order."""
+
+    row: torch.Tensor  # (E,) int64 source of each pair, sorted
+    col: torch.Tensor  # (E,) int64 target of each pair
+    crow: torch.Tensor  # (N + 1,) int64 CSR row offsets
+    by_col: torch.Tensor  # (E,) int64 permutation to column-major order
+    ccol: torch.Tensor  # (M + 1,) int64 CSR offsets of the transpose
+    cost: torch.Tensor  # (E,) float32 squared distance of each pair
+
+
+def _argsort(keys: torch.Tensor) -> torch.Tensor:
+    """Stable argsort; numpy on CPU, where torch.sort is several times slower for this."""
+    if keys.device.type == "cpu":
+        return torch.from_numpy(np.argsort(keys.numpy(), kind="stable"))
+    return torch.argsort(keys, stable=True)
+
+
+def _offsets(sorted_index: torch.Tensor, size: int) -> torch.Tensor:
+    """(size + 1,) CSR offsets of a sorted index vector."""
+    counts = torch.bincount(sorted_index, minlength=size)
+    return torch.cat([counts.new_zeros(1), counts.cumsum(0)])
+
+
+def _edges(x: torch.Tensor, y: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor) -> _Edges:
+    """Union of candidate pairs: targets ``rows`` (N, k) of each source, sources ``cols`` (M, k)
+    of each target; x: (N, 3), y: (M, 3)."""
+    n, m = x.shape[0], y.shape[0]
+    src = torch.arange(n, device=x.device)[:, None].expand_as(rows)
+    dst = torch.arange(m, device=x.device)[:, None].expand_as(cols)
+    keys = torch.cat([(src * m + rows).flatten(), (cols * m + dst).flatten()])
+    keys = keys[_argsort(keys)]
+    keys = torch.unique_consecutive(keys)
+    row, col = keys // m, keys % m
+    by_col = _argsort(col)
+    return _Edges(
+        row=row, col=col, crow=_offsets(row, n), by_col=by_col,
+        ccol=_offsets(col[by_col], m), cost=(x[row] - y[col]).square().sum(1),
+    )
+
+
+def _csr(offsets: torch.Tensor, index: torch.Tensor, values: torch.Tensor, shape: tuple) -> (
+        torch.Tensor):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # "sparse CSR support is in beta"
+        return torch.sparse_csr_tensor(offsets, index, values, shape, check_invariants=False)
+
+
+def _solve_sparse(
+    edges: _Edges,
+    a: torch.Tensor,
+    b: torch.Tensor,
+    g: torch.Tensor,
+    epsilons: list[float],
+    config: SinkhornConfig,
+) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """Balanced Sinkhorn restricted to ``edges``; a: (N,) and b: (M,) masses, g: (M,) initial
+    target potential. Returns f (N,), g (M,) and the iterations run."""
+    n, m = a.shape[0], b.shape[0]
+    f = torch.full_like(a, -math.inf).scatter_reduce_(
+        0, edges.row, g[edges.col] - edges.cost, reduce="amax").neg_()  # as in _solve
+    rows_t = edges.row[edges.by_col]
+    iterations = 0
+    for stage, eps in enumerate(epsilons):
+        last = stage == len(epsilons) - 1
+        logk = (f[edges.row] + g[edges.col] - edges.cost) / eps
+        kernel = logk.clamp_(min=-80.0, max=60.0).exp_()
+        mat = _csr(edges.crow, edges.col, kernel, (n, m))
+        mat_t = _csr(edges.ccol, rows_t, kernel[edges.by_col], (m, n))
+        u, v, done = _iterate(
+            lambda w, k=mat: (k @ w[:, None])[:, 0],
+            lambda w, k=mat_t: (k @ w[:, None])[:, 0],
+            a, b, config.iterations if last else config.stage_iterations,
+            config.tolerance if last else None, config.over_relaxation if last else 1.0,
+        )
+        iterations += done
+        f = f + eps * u.clamp_min(_TINY).log()
+        g = g + eps * v.clamp_min(_TINY).log()
+    return f, g, iterations
+
+
+def _knn(points: torch.Tensor, queries: list[torch.Tensor], ks: list[int]) -> torch.Tensor:
+    """(Q, sum ks) int64 indices of the k nearest ``points`` (P, 3) of each query set (Q, 3)."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(points.cpu().numpy())
+    found = []
+    for query, k in zip(queries, ks):
+        k = min(k, points.shape[0])
+        if k > 0:
+            _, index = tree.query(query.cpu().numpy(), k=k)
+            found.append(np.asarray(index, dtype=np.int64).reshape(-1, k))
+    return torch.from_numpy(np.concatenate(found, axis=1)).to(points.device)
+
+
+def _cluster(points: torch.Tensor, cell: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Centroids (C, 3), point counts (C,) and cell label (N,) of the occupied cubic cells."""
+    cells = torch.floor(points / cell).long()
+    cells -= cells.amin(0)
+    span = int(cells.max()) + 1
+    keys = (cells[:, 0] * span + cells[:, 1]) * span + cells[:, 2]
+    _, label = torch.unique(keys, return_inverse=True)
+    size = int(label.max()) + 1
+    counts = torch.zeros(size, device=points.device).index_add_(
+        0, label, torch.ones_like(points[:, 0]))
+    sums = torch.zeros((size, 3), device=points.device).index_add_(0, label, points)
+    return sums / counts[:, None], counts, label
+
+
+def _multiscale(
+    x: torch.Tensor, y: torch.Tensor, g0: torch.Tensor | None, config: SinkhornConfig
+) -> tuple[_Edges, torch.Tensor, torch.Tensor, int]:
+    """Sinkhorn for large sets: dense between cell centroids down to ``coarse_epsilon``, then
+    sparse on the pairs near each point and near where the coarse plan transports it.
+
+    Args:
+        x: (N, 3), y: (M, 3) normalised float32 sets; g0: (M,) warm target potential or None.
+
+    Returns:
+        support edges, f (N,), g (M,), iterations (coarse + sparse).
+    """
+    n, m = x.shape[0], y.shape[0]
+    xc, ax, lx = _cluster(x, config.coarse_cell)
+    yc, by, ly = _cluster(y, config.coarse_cell)
+    by = by * (n / m)
+    mx = torch.ones((1, xc.shape[0]), dtype=torch.bool, device=x.device)
+    my = torch.ones((1, yc.shape[0]), dtype=torch.bool, device=x.device)
+    coarse_eps = max(config.coarse_epsilon, config.epsilon)
+    coarse = _schedule(config.epsilon_start, coarse_eps, config.scaling)
+    fc, gc, it_coarse = _solve(xc[None], yc[None], mx, my, torch.zeros_like(by)[None], coarse,
+                               config, masses=(ax[None], by[None]))
+    plan = _kernel(xc[None], yc[None], fc, gc, coarse_eps, None)[0]  # (Cx, Cy)
+    # Each point moves with its cell: the cell's plan barycentre minus its centroid.
+    to_y = x + (plan @ yc / plan.sum(1, keepdim=True) - xc)[lx]
+    from_x = plan.T @ xc / plan.sum(0)[:, None]  # (Cy, 3) where each target cell comes from
+    to_x = y + (from_x - yc)[ly]
+    k, near = config.neighbours, config.near_neighbours
+    edges = _edges(x, y, _knn(y, [to_y, x], [k, near]), _knn(x, [to_x, y], [k, near]))
+    a = torch.ones(n, device=x.device)
+    b = torch.full((m,), n / m, device=x.device)
+    if g0 is None:
+        # First-order extension of the coarse potential: grad g(y) = 2 (y - preimage of y).
+        g = gc[0, ly] + 2.0 * ((y - yc[ly]) * (yc - from_x)[ly]).sum(1)
+        fine = _schedule(coarse_eps * config.scaling, config.epsilon, config.scaling)
+    else:
+        fine, g = [config.epsilon], g0
+    f, g, it_fine = _solve_sparse(edges, a, b, g, fine, config)
+    return edges, f, g, it_coarse + it_fine
+
+
+def _winners(
+    target: torch.Tensor, value: torch.Tensor, size: int
+) -> torch.Tensor:
+    """(P,) bool: for each claimed target (P,) in [0, size), the one claim with the largest
+    value wins (ties: the first)."""
+    top = torch.full((size,), -math.inf, device=value.device)
+    top.scatter_reduce_(0, target, value, reduce="amax")
+    is_top = value >= top[target]
+    position = torch.arange(target.numel(), device=value.device)
+    first = torch.full((size,), target.numel(), dtype=torch.long, device=value.device)
+    first.scatter_reduce_(0, target[is_top], position[is_top], reduce="amin")
+    won = position == first[target]
+    if not bool(won.any()):  # only NaN values could do this; never loop forever
+        raise ImgError("Sinkhorn assignment produced non-finite plan values")
+    return won
+
+
+def _edge_argmax(
+    edges: _Edges, score: torch.Tensor, allowed: torch.Tensor, n: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per source, the allowed edge of largest score: (N,) target (-1 if none) and value."""
+    masked = torch.where(allowed, score, -math.inf)
+    best = torch.full((n,), -math.inf, device=score.device)
+    best.scatter_reduce_(0, edges.row, masked, reduce="amax")
+    hit = allowed & (masked >= best[edges.row])
+    position = torch.arange(score.numel(), device=score.device)
+    first = torch.full((n,), score.numel(), dtype=torch.long, device=score.device)
+    first.scatter_reduce_(0, edges.row[hit], position[hit], reduce="amin")
+    found = first < score.numel()
+    target = torch.where(found, edges.col[first.clamp_max(score.numel() - 1)], -1)
+    return target, best
+
+
+def _assign_sparse(
+    edges: _Edges, x: torch.Tensor, y: torch.Tensor, f: torch.Tensor, g: torch.Tensor,
+    one_to_one: bool,
+) -> torch.Tensor:
+    """(N,) int64 plan row argmax over the support, made one-to-one when N <= M."""
+    n, m = x.shape[0], y.shape[0]
+    score = f[edges.row] + g[edges.col] - edges.cost  # log plan entry (times eps)
+    allowed = torch.ones_like(score, dtype=torch.bool)
+    choice, value = _edge_argmax(edges, score, allowed, n)
+    if not one_to_one or n > m:
+        return choice
+    taken = torch.zeros(m, dtype=torch.bool, device=x.device)
+    pending = torch.arange(n, device=x.device)
+    rounds = 0
+    while pending.numel() > 0:
+        rounds += 1
+        won = _winners(choice[pending], value[pending], m)
+        taken[choice[pending[won]]] = True
+        pending = pending[~won]
+        if pending.numel() == 0:
+            break
+        is_pending = torch.zeros(n, dtype=torch.bool, device=x.device)
+        is_pending[pending] = True
+        c, v = _edge_argmax(edges, score, is_pending[edges.row] & ~taken[edges.col], n)
+        choice[pending], value[pending] = c[pending], v[pending]
+        # Sources whose candidates are all taken look at every free target.
+        stuck = pending[c[pending] < 0]
+        if stuck.numel() > 0:
+            row = 2.0 * x[stuck] @ y.T + (g - y.square().sum(1))
+            best, idx = row.masked_fill(taken[None], -math.inf).max(1)
+            choice[stuck] = idx
+            value[stuck] = best + f[stuck] - x[stuck].square().sum(1)
+    log.debug("one-to-one fix-up took %d rounds", rounds)
+    return choice
 
 
 def _problem(
@@ -317,18 +582,29 @@ def match(
     _check_config(config)
     if x.device != y.device:
         raise InputError(f"x is on {x.device} but y is on {y.device}")
+    n, m = x.shape[0], y.shape[0]
     with torch.no_grad():
         xb, yb, mx, my, scale = _problem(x, y, config)
         g0 = None
-        if warm is not None and warm.g.shape == (y.shape[0],):
+        if warm is not None and warm.g.shape == (m,):
             ratio = warm.scale / float(scale[0])
-            g0 = warm.g.to(device=y.device, dtype=torch.float32)[None] * ratio**2
+            g0 = warm.g.to(device=y.device, dtype=torch.float32) * ratio**2
         elif warm is not None:
-            log.debug("warm start ignored: %d targets, state has %d", y.shape[0], warm.g.shape[0])
-        f, g, eps, iterations = _solve(xb, yb, mx, my, g0, config)
-        index = _assign(xb, yb, mx, my, f, g, config.one_to_one)[0]
+            log.debug("warm start ignored: %d targets, state has %d", m, warm.g.shape[0])
+        if n * m <= config.dense_limit:
+            if g0 is None:
+                epsilons = _schedule(config.epsilon_start, config.epsilon, config.scaling)
+                g_init = torch.zeros_like(my, dtype=torch.float32)
+            else:
+                epsilons, g_init = [config.epsilon], g0[None]
+            f, g, iterations = _solve(xb, yb, mx, my, g_init, epsilons, config)
+            index = _assign(xb, yb, mx, my, f, g, config.one_to_one)[0]
+            f, g = f[0], g[0]
+        else:
+            edges, f, g, iterations = _multiscale(xb[0], yb[0], g0, config)
+            index = _assign_sparse(edges, xb[0], yb[0], f, g, config.one_to_one)
         cost = float((x.detach() - y.detach()[index]).norm(dim=1).mean())
-    state = SinkhornState(f=f[0], g=g[0], epsilon=eps, scale=float(scale[0]),
+    state = SinkhornState(f=f, g=g, epsilon=config.epsilon, scale=float(scale[0]),
                           iterations=iterations)
     return Match(index=index, cost=cost, state=state)
 
@@ -338,7 +614,7 @@ def match_batched(
     ys: list[torch.Tensor],
     config: SinkhornConfig | None = None,
 ) -> list[torch.Tensor]:
-    """Solve many small independent problems as one padded batch.
+    """Solve many small independent problems as one padded dense batch.
 
     Args:
         xs: B source sets (Ni, 3). ys: B target sets (Mi, 3), same device.
@@ -361,7 +637,9 @@ def match_batched(
         yb, my = _pad([y.detach().float() for y in ys])
         if config.normalise:
             xb, yb, _ = _normalise(xb, yb, mx, my)
-        f, g, _, _ = _solve(xb, yb, mx, my, None, config)
+        epsilons = _schedule(config.epsilon_start, config.epsilon, config.scaling)
+        g_init = torch.zeros_like(my, dtype=torch.float32)
+        f, g, _ = _solve(xb, yb, mx, my, g_init, epsilons, config)
         index = _assign(xb, yb, mx, my, f, g, config.one_to_one)
     return [index[i, : x.shape[0]] for i, x in enumerate(xs)]
 
