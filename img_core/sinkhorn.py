@@ -254,20 +254,31 @@ def _iterate(
     """
     u = torch.ones_like(a)
     v = torch.ones_like(b)
-    relax = relax_a = relax_b = None
+    safe = (u, v)
+    relax = None  # per-problem over-relaxation factor, (B, 1) or (1,), from iteration 2 on
     done = 0
     for it in range(iterations):
         kv = kmv(v)
         if tolerance is not None and it > 0:
-            err = ((u * kv - a).abs().sum(-1) / a.sum(-1)).max()
-            if float(err) < tolerance:
+            err = (u * kv - a).abs().sum(-1) / a.sum(-1)
+            bad = ~torch.isfinite(err)
+            if relax is not None and bool(bad.any()):
+                # Over-relaxation diverged there: back to its last finite scalings, omega = 1.
+                log.debug("Sinkhorn over-relaxation diverged; continuing with omega = 1")
+                bad = bad[..., None]
+                u, v = torch.where(bad, safe[0], u), torch.where(bad, safe[1], v)
+                relax = torch.where(bad, 1.0, relax)
+                kv = kmv(v)
+                err = (u * kv - a).abs().sum(-1) / a.sum(-1)
+            if float(err.max()) < tolerance:
                 break
+            safe = (u, v)
         u_new = a / kv.clamp_min(_TINY)
-        u = u_new if relax is None else torch.where(relax_a, u_new.pow(omega) * u.pow(relax), 0.0)
+        u = u_new if relax is None else torch.where(a > 0, u_new.pow(relax) * u.pow(1 - relax), 0)
         v_new = b / ktmv(u).clamp_min(_TINY)
-        v = v_new if relax is None else torch.where(relax_b, v_new.pow(omega) * v.pow(relax), 0.0)
-        if omega != 1.0:  # over-relax from the second iteration on; zero masses stay zero
-            relax, relax_a, relax_b = 1.0 - omega, a > 0, b > 0
+        v = v_new if relax is None else torch.where(b > 0, v_new.pow(relax) * v.pow(1 - relax), 0)
+        if omega != 1.0 and relax is None:
+            relax = torch.full((*a.shape[:-1], 1), omega, device=a.device)
         done += 1
     return u, v, done
 
