@@ -1,0 +1,57 @@
+"""Batched MLPs behave exactly like separate networks."""
+
+from __future__ import annotations
+
+import torch
+
+from img_core.mlp import BatchedMLP, FixedTargets, pad_sets, per_model_loss, train_fixed
+
+
+def test_batched_forward_matches_separate_modules() -> None:
+    gen = torch.Generator().manual_seed(3)
+    model = BatchedMLP(4, widths=(3, 16, 32, 3), generator=gen)
+    x = torch.randn(4, 10, 3, generator=gen)
+    out = model(x)
+    for i in range(4):
+        torch.testing.assert_close(out[i], model.extract(i)(x[i]), rtol=1e-5, atol=1e-6)
+
+
+def test_batched_training_equals_separate_training() -> None:
+    gen = torch.Generator().manual_seed(0)
+    widths = (3, 16, 16, 3)
+    model = BatchedMLP(3, widths=widths, generator=gen)
+    sets_in = [torch.randn(n, 3, generator=gen) for n in (5, 9, 7)]
+    sets_out = [s * 0.5 + 0.1 for s in sets_in]
+    inputs, mask = pad_sets(sets_in)
+    targets, _ = pad_sets(sets_out)
+    weights = mask / mask.sum(1, keepdim=True)
+    separate = [model.extract(i) for i in range(3)]
+    train_fixed(model, FixedTargets(inputs, targets, weights), epochs=20, lr=1e-2)
+    for i, net in enumerate(separate):
+        opt = torch.optim.Adam(net.parameters(), lr=1e-2)
+        for _ in range(20):
+            opt.zero_grad()
+            torch.linalg.vector_norm(net(sets_in[i]) - sets_out[i], dim=1).mean().backward()
+            opt.step()
+        n = sets_in[i].shape[0]
+        torch.testing.assert_close(model(inputs)[i, :n], net(sets_in[i]), rtol=1e-4, atol=1e-5)
+
+
+def test_padding_does_not_leak_into_loss() -> None:
+    model = BatchedMLP(2, widths=(3, 8, 3), generator=torch.Generator().manual_seed(1))
+    a = torch.randn(2, 4, 3)
+    inputs, mask = pad_sets([a[0], a[1, :2]], fill=1e3)
+    data = FixedTargets(inputs, torch.zeros_like(inputs), mask / mask.sum(1, keepdim=True))
+    loss = per_model_loss(model(inputs), data)
+    expected = torch.linalg.vector_norm(model.extract(1)(a[1, :2]), dim=-1).mean()
+    torch.testing.assert_close(loss[1], expected)
+
+
+def test_reset_only_selected_models() -> None:
+    model = BatchedMLP(3, widths=(3, 8, 3), generator=torch.Generator().manual_seed(1))
+    before = [w.detach().clone() for w in model.weights]
+    model.reset(torch.tensor([False, True, False]), generator=torch.Generator().manual_seed(9))
+    for b, w in zip(before, model.weights):
+        torch.testing.assert_close(b[0], w[0])
+        torch.testing.assert_close(b[2], w[2])
+        assert not torch.equal(b[1], w[1])
