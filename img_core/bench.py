@@ -1,0 +1,416 @@
+"""iMG benchmark: the paper's Experiments 1-4 on its data, tables beside the paper's numbers.
+
+    python -m img_core.bench [--experiments 1,2,3,4] [--ref-vertices 2562,36002] [--seeds 5]
+        [--shapes rabbit,maxplanck,box] [--quick] [--markdown] [--out docs/benchmark.md]
+        [--data DIR] [--device auto] [--sinkhorn | --all]
+
+Progress goes to stderr, tables to stdout. Every number is the PM distance in mm (mean ± std over
+the iMG seeds 0..S-1, one fixed input cloud per case, as in the paper), with the default
+configuration: unlike the paper, nothing is tuned per object. The protocol (sizes, point
+reduction, noise, which box ground truth) is documented in :mod:`img_core.bench_data`.
+
+Cost: every (shape, condition, reference size) is S full iMG runs. Experiment 2 alone is 9 noise
+cells x 3 shapes per reference size; use --ref-vertices 2562 and fewer seeds on a CPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from img_core import bench_data as bd
+from img_core.api import generate, resolve_device
+from img_core.config import STAGES, ImgConfig
+from img_core.errors import ImgError
+from img_core.reference import ReferenceMesh, icosphere_reference
+
+log = logging.getLogger("img_core.bench")
+
+CLEAN = "clean"
+
+
+@dataclass(frozen=True)
+class StageMetrics:
+    """One stage of one run: PM distance (mm) and its two halves, seconds, self-intersections."""
+
+    stage: str
+    pm: float
+    mesh_to_truth: float
+    truth_to_mesh: float
+    seconds: float
+    self_intersections: int
+
+
+@dataclass
+class Runner:
+    """Runs iMG on a case for every seed, once: results are cached by (shape, condition, V)."""
+
+    config: ImgConfig
+    seeds: int
+    device: str
+    self_intersections: bool = True
+    _refs: dict[int, ReferenceMesh] = field(default_factory=dict)
+    cache: dict[tuple[str, str, int], list[dict[str, StageMetrics]]] = field(default_factory=dict)
+
+    def reference(self, n: int) -> ReferenceMesh:
+        if n not in self._refs:
+            self._refs[n] = icosphere_reference(n, self.config.tau_a)
+        return self._refs[n]
+
+    def run(
+        self, shape: bd.Shape, condition: str, points: np.ndarray, n: int
+    ) -> list[dict[str, StageMetrics]]:
+        key = (shape.name, condition, n)
+        if key in self.cache:
+            return self.cache[key]
+        from img_core import metrics  # by another module; imported late so --help always works
+
+        ref = self.reference(n)
+        runs = []
+        for seed in range(self.seeds):
+            log.info("%s %s V=%d seed %d: %d points", shape.name, condition, n, seed, len(points))
+            gen = generate(points, ref, STAGES, self.config, seed, self.device, _progress)
+            per_stage = {}
+            for st in gen.stages:
+                pm = metrics.pm_distance(
+                    st.vertices, gen.faces, shape.truth_vertices, shape.truth_faces
+                )
+                si = (
+                    metrics.self_intersections(st.vertices, gen.faces)
+                    if self.self_intersections
+                    else -1
+                )
+                per_stage[st.name] = StageMetrics(
+                    st.name,
+                    float(pm.value),
+                    float(pm.mesh_to_truth),
+                    float(pm.truth_to_mesh),
+                    st.seconds,
+                    int(si),
+                )
+                log.info(
+                    "  %-6s PM %.3f mm  %.1f s  self-int %d", st.name, pm.value, st.seconds, si
+                )
+            runs.append(per_stage)
+        self.cache[key] = runs
+        return runs
+
+
+def _progress(task: str, done: int, total: int) -> None:
+    if done == total or done % max(1, total // 4) == 0:
+        log.debug("    %s %d/%d", task, done, total)
+
+
+Runs = list[dict[str, StageMetrics]]
+
+
+def _stat(runs: Runs, stage: str, attr: str = "pm", digits: int = 2) -> str:
+    return bd.mean_std([getattr(r[stage], attr) for r in runs if stage in r], digits)
+
+
+def _si(runs: Runs, stage: str) -> str:
+    counts = [r[stage].self_intersections for r in runs if stage in r]
+    if not counts or min(counts) < 0:
+        return "—"
+    return f"{np.mean(counts):.0f}" if len(set(counts)) == 1 else f"{min(counts)}–{max(counts)}"
+
+
+def noisy(shape: bd.Shape, delta: float, sigma: float, data_seed: int) -> np.ndarray:
+    """The shape's input cloud with the paper's noise, fixed by the data seed."""
+    return bd.add_uniform_noise(
+        shape.points, delta, sigma, bd.data_rng(data_seed, shape.name, delta, sigma)
+    )
+
+
+def _cond(delta: float, sigma: float) -> str:
+    return f"noise {delta:g}% {sigma:g}mm"
+
+
+HEAD1 = ("Shape", "Stage", "PM (mm)", "paper", "mesh→truth", "truth→mesh", "seconds", "self-int.")
+NOTES1 = (
+    "paper: Table 1 (36,002 vertices, beta and tau_e tuned per object); at 2,562 vertices only "
+    "the fine value exists (Table 4).",
+    "self-int.: intersecting triangle pairs (range over seeds when they differ).",
+)
+NOTES2 = (
+    "The paper gives this grid only as a figure (Fig. 13, no numbers); its Table 4 has "
+    "δ=40 % σ=3 mm at 2,562 vertices: rabbit 0.56, Max Planck 0.58, box 1.21 mm.",
+    "Noise: δ % of the points (seeded) get U[-σ, σ] mm per coordinate.",
+)
+HEAD3 = ("Ref. vertices", *STAGES, "paper iMG", "paper scanned mesh", "points→cube", "self-int.")
+NOTES3 = (
+    f"Input: {bd.SCAN_BOX}; paper: Table 3 (36,002 vertices).",
+    "points→cube: mean distance of the scan's points to the cube (the file has no "
+    "triangles, so the scanned mesh's own PM cannot be recomputed).",
+)
+NOTES4 = (
+    "paper: Table 4 (iMG column). The authors' noised box file does not follow the paper's "
+    "uniform noise (about 26 % of points moved, std about 3 mm); shown for reference.",
+)
+
+
+def experiment1(r: Runner, shapes: Sequence[bd.Shape], sizes: Sequence[int]) -> list[bd.Section]:
+    out = []
+    for n in sizes:
+        rows = []
+        for s in shapes:
+            runs = r.run(s, CLEAN, s.points, n)
+            for i, st in enumerate(STAGES):
+                paper = bd.PAPER_TABLE1.get(s.name, (None,) * 3)[i] if n == 36002 else None
+                if n == 2562 and st == "fine":
+                    paper = bd.PAPER_TABLE4_CLEAN.get(s.name)
+                label = bd.LABELS[s.name] if i == 0 else ""
+                stats = [_stat(runs, st, a) for a in ("mesh_to_truth", "truth_to_mesh")]
+                seconds = _stat(runs, st, "seconds", 1)
+                row = (label, st, _stat(runs, st), bd.paper_cell(paper), *stats, seconds)
+                rows.append((*row, _si(runs, st)))
+        title = f"Experiment 1: clean simulation data, {n:,} reference vertices"
+        out.append(bd.Section(title, HEAD1, tuple(rows), NOTES1))
+    return out
+
+
+def experiment2(
+    r: Runner, shapes: Sequence[bd.Shape], sizes: Sequence[int], data_seed: int
+) -> list[bd.Section]:
+    out = []
+    heads = ("Shape", "clean", *(f"δ={d:g}% σ={sg:g}" for d, sg in bd.NOISE_GRID))
+    for n in sizes:
+        rows = []
+        for s in shapes:
+            cells = [_stat(r.run(s, CLEAN, s.points, n), "fine")]
+            for d, sg in bd.NOISE_GRID:
+                cells.append(_stat(r.run(s, _cond(d, sg), noisy(s, d, sg, data_seed), n), "fine"))
+            rows.append((bd.LABELS[s.name], *cells))
+        title = f"Experiment 2: noisy simulation data, fine PM (mm), {n:,} reference vertices"
+        out.append(bd.Section(title, heads, tuple(rows), NOTES2))
+    return out
+
+
+def experiment3(r: Runner, data_dir: Path | None, sizes: Sequence[int]) -> list[bd.Section]:
+    title = "Experiment 3: iPhone 11 TrueDepth scan of the printed box vs the 100 mm cube"
+    scan = bd.load_scan_box(data_dir)
+    if scan is None:
+        return [bd.Section(title, notes=(f"skipped: {bd.SCAN_BOX} not found under {data_dir}",))]
+    dist = bd.surface_distance(scan.points, scan.truth_vertices, scan.truth_faces)
+    paper = (
+        bd.paper_cell(bd.PAPER_TABLE3_BOX["img"]),
+        bd.paper_cell(bd.PAPER_TABLE3_BOX["scanned_mesh"]),
+    )
+    rows = []
+    for n in sizes:
+        runs = r.run(scan, "iphone scan", scan.points, n)
+        pms = tuple(_stat(runs, st) for st in STAGES)
+        rows.append((f"{n:,}", *pms, *paper, f"{dist.mean():.2f}", _si(runs, "fine")))
+    return [bd.Section(title, HEAD3, tuple(rows), NOTES3)]
+
+
+def experiment4(
+    r: Runner, shapes: Sequence[bd.Shape], data_dir: Path | None, data_seed: int
+) -> list[bd.Section]:
+    n, (d, sg) = 2562, bd.TABLE4_NOISE
+    rows = []
+    for s in shapes:
+        clean = _stat(r.run(s, CLEAN, s.points, n), "fine")
+        dirty = _stat(r.run(s, _cond(d, sg), noisy(s, d, sg, data_seed), n), "fine")
+        paper = [
+            bd.paper_cell(t.get(s.name)) for t in (bd.PAPER_TABLE4_CLEAN, bd.PAPER_TABLE4_NOISY)
+        ]
+        rows.append((bd.LABELS[s.name], clean, paper[0], dirty, paper[1]))
+    authors = bd.load_authors_noisy_box(data_dir)
+    box = next((s for s in shapes if s.name == "box"), None)
+    if authors is not None and box is not None:
+        runs = r.run(box, "authors' noised file", authors, n)
+        rows.append(("Box (authors' noised file)", "", "", _stat(runs, "fine"), ""))
+    heads = ("Shape", "clean", "paper", f"noise δ={d:g}% σ={sg:g} mm", "paper")
+    title = "Experiment 4: iMG at 2,562 reference vertices, fine-stage PM (mm)"
+    return [bd.Section(title, heads, tuple(rows), NOTES4)]
+
+
+def timing(r: Runner, sizes: Sequence[int]) -> bd.Section:
+    rows, totals = [], {}
+    for n in sizes:
+        runs = [
+            run for (_, cond, v), rs in r.cache.items() if cond == CLEAN and v == n for run in rs
+        ]
+        if not runs:
+            continue
+        sec = {st: float(np.mean([run[st].seconds for run in runs])) for st in STAGES}
+        totals[n] = sec
+        gc, allt = sec["global"] + sec["coarse"], sum(sec.values())
+        rows.append(
+            (
+                f"{n:,}",
+                *(f"{sec[st]:.1f}" for st in STAGES),
+                f"{gc:.1f}",
+                f"{allt:.1f}",
+                str(len(runs)),
+            )
+        )
+    notes = [
+        "Mean seconds per stage over the clean Experiment 1 runs (all shapes and seeds). "
+        "Issue targets at 2,562 vertices, 2,500 points, 2-core CPU: global + coarse < 90 s, "
+        "all three < 180 s."
+    ]
+    if len(totals) >= 2:
+        lo, hi = min(totals), max(totals)
+        growth = ", ".join(
+            f"{st} x{totals[hi][st] / totals[lo][st]:.1f} "
+            f"(~V^{np.log(totals[hi][st] / totals[lo][st]) / np.log(hi / lo):.2f})"
+            for st in STAGES
+            if totals[lo][st] > 0
+        )
+        notes.append(f"From {lo:,} to {hi:,} vertices (x{hi / lo:.1f}): {growth}.")
+    return bd.Section(
+        "Timing: seconds per stage",
+        ("Ref. vertices", *STAGES, "global+coarse", "total", "runs"),
+        tuple(rows),
+        tuple(notes),
+    )
+
+
+def sinkhorn_section() -> bd.Section:
+    from img_core import bench_sinkhorn  # by another module
+
+    return bd.Section("Sinkhorn matching: speed and quality", text=bench_sinkhorn.run())
+
+
+def _ints(text: str) -> list[int]:
+    return [int(t) for t in text.split(",") if t.strip()]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m img_core.bench", description=__doc__.split("\n")[0])
+    p.add_argument("--experiments", default="1,2,3,4", help="comma list of 1,2,3,4")
+    p.add_argument("--ref-vertices", default="2562,36002", help="reference sizes (10 n^2 + 2)")
+    p.add_argument("--seeds", type=int, default=5, help="iMG runs per case (seeds 0..S-1)")
+    p.add_argument(
+        "--shapes",
+        default=None,
+        help="comma list of rabbit,maxplanck,box,ellipsoid,roundbox (default: the "
+        "paper's three, or the procedural two without the data folder)",
+    )
+    p.add_argument("--points", type=int, default=2500, help="input points taken from each truth")
+    p.add_argument(
+        "--data",
+        type=Path,
+        default=None,
+        help=f"benchmark data folder (default ${bd.DATA_ENV} or ../shared/benchmarks)",
+    )
+    p.add_argument("--data-seed", type=int, default=0, help="seed of point reduction and noise")
+    p.add_argument("--device", default="auto", help="auto, cpu or cuda")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="smoke test: 1 seed, 2,562 vertices, epochs x0.1 (unless --epoch-scale)",
+    )
+    p.add_argument("--epoch-scale", type=float, default=None, help="multiply every stage's epochs")
+    p.add_argument("--no-self-intersections", action="store_true", help="skip that count")
+    p.add_argument("--sinkhorn", action="store_true", help="add the Sinkhorn timing table")
+    p.add_argument("--all", action="store_true", help="experiments 1-4 and the Sinkhorn table")
+    p.add_argument("--markdown", action="store_true", help="GitHub tables on stdout")
+    p.add_argument("--out", type=Path, default=None, help="also write the markdown report here")
+    p.add_argument("--json", type=Path, default=None, help="write every run's metrics here")
+    p.add_argument("-v", "--verbose", action="store_true", help="log training progress too")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        stream=sys.stderr,
+        format="%(asctime)s %(message)s",
+        datefmt="%H:%M:%S",
+    )
+    try:
+        return _main(args)
+    except ImgError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+
+
+def _main(args: argparse.Namespace) -> int:
+    exps = {1, 2, 3, 4} if args.all else set(_ints(args.experiments))
+    sizes = [2562] if args.quick else _ints(args.ref_vertices)
+    seeds = 1 if args.quick else args.seeds
+    scale = args.epoch_scale if args.epoch_scale is not None else (0.1 if args.quick else 1.0)
+    data_dir = args.data or bd.default_data_dir()
+    have_data = bd.has_paper_data(data_dir)
+    if not have_data:
+        log.warning("benchmark data not found under %s: using procedural shapes", data_dir)
+    names = (
+        [t.strip() for t in args.shapes.split(",") if t.strip()]
+        if args.shapes
+        else list(bd.PAPER_SHAPES if have_data else bd.PROCEDURAL_SHAPES)
+    )
+    shapes = [bd.load_shape(nm, data_dir, args.points, args.data_seed) for nm in names]
+    for s in shapes:
+        ext = np.ptp(s.truth_vertices, axis=0)
+        log.info(
+            "%s: %d points, truth %d V (%.1f x %.1f x %.1f mm) from %s",
+            s.name,
+            len(s.points),
+            len(s.truth_vertices),
+            *ext,
+            s.source,
+        )
+    device = str(resolve_device(args.device))
+    config = bd.scale_epochs(ImgConfig(), scale)
+    runner = Runner(config, seeds, device, not args.no_self_intersections)
+
+    sections: list[bd.Section] = []
+    if 1 in exps:
+        sections += experiment1(runner, shapes, sizes)
+    if 2 in exps:
+        sections += experiment2(runner, shapes, sizes, args.data_seed)
+    if 3 in exps:
+        sections += experiment3(runner, data_dir if have_data else None, sizes)
+    if 4 in exps:
+        sections += experiment4(runner, shapes, data_dir if have_data else None, args.data_seed)
+    if any(cond == CLEAN for _, cond, _ in runner.cache):
+        sections.append(timing(runner, sizes))
+    if args.sinkhorn or args.all:
+        sections.append(sinkhorn_section())
+
+    info = bd.machine_info(device)
+    info.update(
+        {
+            "seeds": str(seeds),
+            "epoch scale": f"{scale:g}",
+            "input points": str(args.points),
+            "data": str(data_dir) if have_data else "procedural shapes (data not found)",
+        }
+    )
+    print(bd.render(sections, info, args.markdown), end="")
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(bd.render(sections, info, markdown=True))
+        log.info("wrote %s", args.out)
+    if args.json:
+        from img_core.io import write_json
+
+        write_json(
+            args.json,
+            [
+                {
+                    "shape": k[0],
+                    "condition": k[1],
+                    "ref_vertices": k[2],
+                    "seed": i,
+                    "stages": {st: asdict(m) for st, m in run.items()},
+                }
+                for k, rs in runner.cache.items()
+                for i, run in enumerate(rs)
+            ],
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
