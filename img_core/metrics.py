@@ -1,0 +1,197 @@
+"""Evaluation metrics of an isomorphic mesh: PM distance (paper eq. PM), Chamfer distance,
+isomorphism and self-intersection counts. Not used in training (Open3D is allowed here)."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from img_core.errors import InputError
+
+log = logging.getLogger(__name__)
+
+_PAIR_CHUNK = 200_000  # triangle pairs per vectorised narrow-phase batch
+
+
+@dataclass(frozen=True)
+class PMDistance:
+    """Point-mesh distance between a mesh R and its ground truth G (paper eq. PM)."""
+
+    mesh_to_truth: float
+    """Mean distance of R's vertices to G's surface."""
+    truth_to_mesh: float
+    """Mean distance of G's vertices to R's surface."""
+    value: float
+    """Half the sum of the two means: the PM distance."""
+
+
+def _check_points(name: str, points: np.ndarray) -> np.ndarray:
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise InputError(f"{name} must have shape (N, 3), got {points.shape}")
+    if points.shape[0] == 0:
+        raise InputError(f"{name} is empty")
+    if not np.isfinite(points).all():
+        raise InputError(f"{name} contains NaN or infinite coordinates")
+    return points.astype(np.float64)
+
+
+def _check_faces(name: str, faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    faces = np.asarray(faces)
+    if faces.ndim != 2 or faces.shape[1] != 3 or faces.shape[0] == 0:
+        raise InputError(f"{name} must have shape (F, 3) with F > 0, got {faces.shape}")
+    if not np.issubdtype(faces.dtype, np.integer):
+        raise InputError(f"{name} must hold integer vertex indices, got {faces.dtype}")
+    if faces.min() < 0 or faces.max() >= n_vertices:
+        raise InputError(f"{name} indexes vertices outside 0..{n_vertices - 1}")
+    return faces.astype(np.int64)
+
+
+def point_to_mesh(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Exact distance of each point to the nearest triangle of a mesh.
+
+    Args:
+        points: (N, 3) query points. vertices: (V, 3), faces: (F, 3) int the mesh.
+
+    Returns:
+        (N,) float64 distances. Open3D computes in float32, so both are first centred on the
+        mesh's bounding-box centre (keeps float32 precision for meshes far from the origin).
+    """
+    import open3d as o3d
+
+    points = _check_points("points", points)
+    vertices = _check_points("vertices", vertices)
+    faces = _check_faces("faces", faces, vertices.shape[0])
+    centre = 0.5 * (vertices.min(0) + vertices.max(0))
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3d.core.Tensor((vertices - centre).astype(np.float32)),
+        o3d.core.Tensor(faces.astype(np.uint32)),
+    )
+    query = o3d.core.Tensor((points - centre).astype(np.float32))
+    return scene.compute_distance(query).numpy().astype(np.float64)
+
+
+def pm_distance(
+    vertices: np.ndarray, faces: np.ndarray, truth_vertices: np.ndarray, truth_faces: np.ndarray
+) -> PMDistance:
+    """PM distance between a mesh (vertices (V, 3), faces (F, 3)) and the ground-truth mesh."""
+    to_truth = float(point_to_mesh(vertices, truth_vertices, truth_faces).mean())
+    to_mesh = float(point_to_mesh(truth_vertices, vertices, faces).mean())
+    return PMDistance(mesh_to_truth=to_truth, truth_to_mesh=to_mesh,
+                      value=0.5 * (to_truth + to_mesh))
+
+
+def pm_distance_to_points(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> float:
+    """One-sided PM distance: mean distance of the (N, 3) input points to the mesh surface."""
+    return float(point_to_mesh(points, vertices, faces).mean())
+
+
+def chamfer(a: np.ndarray, b: np.ndarray) -> float:
+    """Symmetric Chamfer distance: the mean of the two nearest-neighbour mean distances.
+
+    Args:
+        a: (N, 3), b: (M, 3) point sets.
+    """
+    a = _check_points("a", a)
+    b = _check_points("b", b)
+    a_to_b, _ = cKDTree(b).query(a)
+    b_to_a, _ = cKDTree(a).query(b)
+    return 0.5 * (float(a_to_b.mean()) + float(b_to_a.mean()))
+
+
+def _canonical_faces(faces: np.ndarray) -> np.ndarray:
+    """Faces rotated (orientation kept) to start at their smallest index, then sorted."""
+    start = faces.argmin(1)
+    rolled = np.stack([faces[np.arange(len(faces)), (start + k) % 3] for k in range(3)], 1)
+    return rolled[np.lexsort(rolled.T[::-1])]
+
+
+def is_isomorphic(
+    faces: np.ndarray, reference_faces: np.ndarray, n_vertices: int, n_reference_vertices: int
+) -> bool:
+    """True when a mesh has the reference mesh's vertex count and exactly its triangles.
+
+    Vertex i of one mesh corresponds to vertex i of the other (iMG keeps the indices), so
+    this compares the face sets, each face up to a rotation that keeps its orientation.
+    """
+    if n_vertices != n_reference_vertices:
+        return False
+    faces = _check_faces("faces", faces, n_vertices)
+    reference_faces = _check_faces("reference_faces", reference_faces, n_reference_vertices)
+    if faces.shape != reference_faces.shape:
+        return False
+    return bool(np.array_equal(_canonical_faces(faces), _canonical_faces(reference_faces)))
+
+
+def _candidate_pairs(tri: np.ndarray) -> np.ndarray:
+    """(P, 2) pairs of triangles (F, 3, 3) whose bounding boxes overlap (broad phase)."""
+    centre = tri.mean(1)
+    radius = np.linalg.norm(tri - centre[:, None], axis=2).max(1)
+    # Bounding spheres overlap only within the largest radius sum: a ball query finds them all.
+    pairs = cKDTree(centre).query_pairs(2.0 * float(radius.max()), output_type="ndarray")
+    i, j = pairs[:, 0], pairs[:, 1]
+    near = np.linalg.norm(centre[i] - centre[j], axis=1) <= radius[i] + radius[j]
+    i, j = i[near], j[near]
+    lo, hi = tri.min(1), tri.max(1)
+    boxes = np.all((lo[i] <= hi[j]) & (lo[j] <= hi[i]), axis=1)
+    return np.stack([i[boxes], j[boxes]], 1)
+
+
+def _segments_cross(p: np.ndarray, q: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """(P,) bool: segment p->q (P, 3) crosses triangle tri (P, 3, 3) (Moller-Trumbore).
+
+    Segments parallel to the triangle's plane never count (coplanar overlaps are missed).
+    """
+    d = q - p
+    e1 = tri[:, 1] - tri[:, 0]
+    e2 = tri[:, 2] - tri[:, 0]
+    h = np.cross(d, e2)
+    det = np.einsum("ij,ij->i", e1, h)
+    scale = np.linalg.norm(d, axis=1) * np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1)
+    ok = np.abs(det) > 1e-12 * scale
+    inv = np.divide(1.0, det, out=np.zeros_like(det), where=ok)
+    s = p - tri[:, 0]
+    u = inv * np.einsum("ij,ij->i", s, h)
+    qv = np.cross(s, e1)
+    v = inv * np.einsum("ij,ij->i", d, qv)
+    t = inv * np.einsum("ij,ij->i", e2, qv)
+    return ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t >= 0) & (t <= 1)
+
+
+def _triangles_intersect(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(P,) bool: triangles a, b (P, 3, 3) intersect (an edge of one crosses the other)."""
+    hit = np.zeros(len(a), dtype=bool)
+    for k in range(3):
+        hit |= _segments_cross(a[:, k], a[:, (k + 1) % 3], b)
+        hit |= _segments_cross(b[:, k], b[:, (k + 1) % 3], a)
+    return hit
+
+
+def self_intersections(vertices: np.ndarray, faces: np.ndarray) -> int:
+    """Number of intersecting triangle pairs of a mesh.
+
+    Pairs that share a vertex (or an edge) are skipped: they touch by construction, and a
+    fold-over between neighbours shows up as crossings with the triangles around them.
+    Coplanar overlaps are not detected. Broad phase: bounding-sphere ball query and box
+    overlap; narrow phase: vectorised segment-triangle tests of the six edges.
+
+    Args:
+        vertices: (V, 3), faces: (F, 3) int.
+    """
+    vertices = _check_points("vertices", vertices)
+    faces = _check_faces("faces", faces, vertices.shape[0])
+    tri = vertices[faces]
+    pairs = _candidate_pairs(tri)
+    fi, fj = faces[pairs[:, 0]], faces[pairs[:, 1]]
+    shared = (fi[:, :, None] == fj[:, None, :]).any(axis=(1, 2))
+    pairs = pairs[~shared]
+    count = 0
+    for start in range(0, len(pairs), _PAIR_CHUNK):
+        chunk = pairs[start : start + _PAIR_CHUNK]
+        count += int(_triangles_intersect(tri[chunk[:, 0]], tri[chunk[:, 1]]).sum())
+    log.debug("self-intersections: %d of %d candidate pairs", count, len(pairs))
+    return count
