@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import platform
 from pathlib import Path
@@ -27,11 +28,13 @@ def _reference(args: argparse.Namespace):
 def mesh_points(points: np.ndarray, args: argparse.Namespace, progress: Bars):
     """Run iMG on ``points`` (N, 3) with the CLI's options; returns the Generation."""
     import img_core
+    from img_core.config import scaled_epochs
 
     return img_core.generate(
         points,
         reference=_reference(args),
         stages=args.stages.split(","),
+        config=scaled_epochs(img_core.ImgConfig(), args.epochs_scale),
         seed=args.seed,
         device=args.device,
         progress=progress,
@@ -99,8 +102,106 @@ def run_points(args: argparse.Namespace) -> int:
     return 0
 
 
-def run_replay(args: argparse.Namespace) -> int:
-    raise CaptureError("--replay is not implemented yet (capture pipeline pending)")
+class _Counted:
+    """Wrap a frame iterator to drive the "read" progress bar."""
+
+    def __init__(self, frames, total: int, progress: Bars) -> None:
+        self.frames, self.total, self.progress, self.count = frames, total, progress, 0
+
+    def __iter__(self):
+        for frame in self.frames:
+            self.count += 1
+            self.progress("read frames", self.count, self.total)
+            yield frame
+
+
+def fuse_recording(location: str, args: argparse.Namespace, bars: Bars, frames=None):
+    """Read (or take) frames and fuse them; returns (FusedCloud, source description, truth)."""
+    from capture.fusion import FusionConfig, fuse
+    from capture.sources import SourceOptions, open_source
+    from capture.synth.truth import load_truth
+
+    truth = load_truth(location) if frames is None else None
+    true_poses = None if truth is None else list(truth.camera_to_object)
+    config = FusionConfig(points_target=args.points_target)
+    if frames is not None:
+        return fuse(frames, config, bars, None), {"source": "live"}, None
+    options = SourceOptions(depth_topic=args.depth_topic, max_frames=args.max_frames)
+    with open_source(location, options) as source:
+        counted = _Counted(iter(source), len(source), bars)
+        cloud = fuse(counted, config, bars, true_poses)
+        described = source.describe()
+    return cloud, described, truth
+
+
+def truth_in_output_frame(path: str, cloud, truth) -> tuple[np.ndarray, np.ndarray]:
+    """The ``--truth`` mesh in the fused cloud's output frame.
+
+    A synthetic recording's truth poses give the exact object -> output transform; any other
+    truth mesh must already be in the output frame (upright, turntable-centred, metres).
+    """
+    from img_core.io import read_mesh
+
+    v, f = read_mesh(path)
+    if truth is not None:
+        out_from_obj = cloud.transform @ np.linalg.inv(truth.camera_to_object[0])
+        v = v @ out_from_obj[:3, :3].T + out_from_obj[:3, 3]
+    return v, f
+
+
+def replay_report(cloud, described, generation, args, truth) -> dict[str, object]:
+    from img_core import metrics
+
+    report: dict[str, object] = {
+        "mode": "replay" if args.replay else "live",
+        "input": str(args.replay or args.camera),
+        "recording": described,
+        "unit": "m",
+        "frame": "upright turntable-centred: origin on the turntable axis at the disc, +z up",
+        "output_from_first_camera": np.asarray(cloud.transform).tolist(),
+        "frames_read": cloud.frames_read,
+        "frames_used": cloud.frames_used,
+        "fusion": {
+            **cloud.figures,
+            "views": [dataclasses.asdict(v) for v in cloud.views],
+        },
+        **mesh_report(generation, cloud.points),
+    }
+    if args.truth:
+        tv, tf = truth_in_output_frame(args.truth, cloud, truth)
+        pm = metrics.pm_distance(generation.vertices, generation.faces, tv, tf)
+        report["truth"] = {
+            "mesh": str(args.truth),
+            "pm_distance_m": pm.value,
+            "mesh_to_truth_m": pm.mesh_to_truth,
+            "truth_to_mesh_m": pm.truth_to_mesh,
+            "cloud_to_truth_mean_m": float(metrics.point_to_mesh(cloud.points, tv, tf).mean()),
+            "stages_pm_distance_m": {
+                s.name: metrics.pm_distance(s.vertices, generation.faces, tv, tf).value
+                for s in generation.stages
+            },
+        }
+    return report
+
+
+def run_replay(args: argparse.Namespace, frames=None) -> int:
+    from img_core.io import atomic_outputs, write_json, write_points_ply
+
+    if args.truth and not Path(args.truth).is_file():
+        raise CaptureError(f"truth mesh not found: {args.truth}")
+    bars = Bars(enabled=not args.quiet)
+    try:
+        cloud, described, truth = fuse_recording(args.replay, args, bars, frames)
+        bars.close()
+        generation = mesh_points(cloud.points, args, bars)
+    finally:
+        bars.close()
+    report = replay_report(cloud, described, generation, args, truth)
+    with atomic_outputs(args.output) as stage:
+        write_points_ply(stage / "cloud.ply", cloud.points, cloud.normals)
+        write_mesh_outputs(stage, generation)
+        write_json(stage / "report.json", report)
+    return 0
 
 
 def run_live(args: argparse.Namespace) -> int:

@@ -53,6 +53,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     mesh.add_argument("--seed", type=int, default=0, help="random seed (same seed, same mesh)")
     mesh.add_argument(
+        "--epochs-scale",
+        type=float,
+        default=1.0,
+        metavar="F",
+        help="multiply every stage's training steps by F (e.g. 0.1 for a quick preview)",
+    )
+    mesh.add_argument(
         "--device", choices=("auto", "cpu", "cuda"), default="auto", help="torch device"
     )
 

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from img_core.coarse_map import CoarseConfig
+from img_core.errors import InputError
 from img_core.fine.config import FineConfig
 from img_core.global_map import GlobalConfig
 from img_core.reference import TAU_A
@@ -30,6 +31,24 @@ class ImgConfig:
     """Angular radius (rad) of the 32 coarse local meshes."""
 
 
+def scaled_epochs(config: ImgConfig, factor: float) -> ImgConfig:
+    """``config`` with every stage's training steps multiplied by ``factor`` (at least 1 step)."""
+    if factor <= 0:
+        raise InputError(f"epochs scale must be > 0, got {factor}")
+    if factor == 1:
+        return config
+
+    def scale(obj, *names: str):
+        return replace(obj, **{n: max(1, round(getattr(obj, n) * factor)) for n in names})
+
+    return replace(
+        config,
+        global_map=scale(config.global_map, "epochs", "check_epochs"),
+        coarse=scale(config.coarse, "epochs", "refine_epochs"),
+        fine=scale(config.fine, "epochs", "epochs_second"),
+    )
+
+
 __all__ = [
     "STAGES",
     "CoarseConfig",
@@ -37,4 +56,5 @@ __all__ = [
     "GlobalConfig",
     "ImgConfig",
     "SinkhornConfig",
+    "scaled_epochs",
 ]
