@@ -1,0 +1,418 @@
+"""Fuse the views of a turntable recording into one upright, turntable-centred point cloud."""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from capture.errors import FusionError
+from capture.frames import DepthFrame
+from capture.fusion.backproject import _check_depth, backproject, pixel_rays, valid_depth_mask
+from capture.fusion.config import FusionConfig
+from capture.fusion.merge import merge_views
+from capture.fusion.posegraph import pose_graph_registration
+from capture.fusion.refine import refine_rigid
+from capture.fusion.register import (
+    Registration,
+    ViewCloud,
+    evaluate_pair,
+    turntable_registration,
+)
+from capture.fusion.turntable import (
+    Plane,
+    axis_from_motions,
+    disc_circle,
+    fit_plane,
+    footprint_component,
+    output_transform,
+    rotation_angle_deg,
+    rotation_between,
+)
+
+log = logging.getLogger(__name__)
+
+Progress = Callable[[str, int, int], None]
+
+MIN_POINTS = 100
+"""A fused cloud with fewer points than this is not worth handing on."""
+
+
+@dataclass(frozen=True)
+class ViewRegistration:
+    """How well one view fits its neighbour after registration.
+
+    ``fitness``: share of its points within ``icp_distance`` of the previous view (view 0: of
+    the next one); ``rmse``: RMS distance of those points (m); ``rotation_error_deg``: angle
+    between its estimated and true rotation relative to the first view, when truth is known.
+    """
+
+    index: int
+    fitness: float
+    rmse: float
+    rotation_error_deg: float | None = None
+
+
+@dataclass(frozen=True)
+class FusedCloud:
+    """The fused object.
+
+    ``points``: (N, 3) float64 metres in the output frame: origin where the turntable axis meets
+    the disc, +z up the axis, +x the first camera's x axis laid on the disc (turned back to the
+    turntable's angle 0 when angles are known). ``normals``: (N, 3) float64 unit or None.
+    ``transform``: (4, 4) camera coordinates of the first used frame -> output frame.
+    """
+
+    points: np.ndarray
+    normals: np.ndarray | None
+    transform: np.ndarray
+    views: list[ViewRegistration]
+    frames_read: int
+    frames_used: int
+    figures: dict[str, object] = field(default_factory=dict)
+
+
+def _transform(points: np.ndarray, t: np.ndarray) -> np.ndarray:
+    return points @ t[:3, :3].T + t[:3, 3]
+
+
+def _voxel(points: np.ndarray, size: float) -> np.ndarray:
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
+    return np.asarray(pcd.voxel_down_sample(size).points)
+
+
+def _registration_copy(
+    points: np.ndarray, camera: np.ndarray, voxel: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """A sparser copy of a view's points with normals facing the camera: (M, 3) each."""
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)).voxel_down_sample(voxel)
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * voxel, max_nn=30))
+    pcd.orient_normals_towards_camera_location(camera)
+    return np.asarray(pcd.points).copy(), np.asarray(pcd.normals).copy()
+
+
+def _mode(frame: DepthFrame, config: FusionConfig) -> str:
+    if config.use_poses and frame.pose is not None:
+        return "poses"
+    if config.use_turntable and frame.turntable_deg is not None:
+        return "turntable"
+    return "icp"
+
+
+def _check_frame(frame: object, position: int) -> DepthFrame:
+    if not isinstance(frame, DepthFrame):
+        raise FusionError(f"frame {position} is a {type(frame).__name__}, not a DepthFrame")
+    if frame.pose is not None and np.asarray(frame.pose).shape != (4, 4):
+        raise FusionError(f"frame {position} pose must be 4x4, got {np.shape(frame.pose)}")
+    return frame
+
+
+class _Views:
+    """Accumulates the object points of each view; holds no depth image."""
+
+    def __init__(self, config: FusionConfig) -> None:
+        self.config = config
+        self.views: list[ViewCloud] = []
+        self.mode: str | None = None
+        self.plane: Plane | None = None
+        self.clearance = 0.0
+        self.centre2d: np.ndarray | None = None
+        self.disc: tuple[np.ndarray, float, float] | None = None
+        self.first_pose_inv: np.ndarray | None = None
+        self.no_depth = 0
+        self._ray_cache: tuple[object, np.ndarray] | None = None
+
+    def _rays(self, frame: DepthFrame) -> np.ndarray:
+        if self._ray_cache is None or self._ray_cache[0] != frame.intrinsics:
+            self._ray_cache = (frame.intrinsics, pixel_rays(frame.intrinsics))
+        return self._ray_cache[1]
+
+    def add(self, frame: DepthFrame, position: int) -> None:
+        cfg = self.config
+        depth = _check_depth(frame.depth, frame.intrinsics)
+        valid = valid_depth_mask(depth, cfg.min_depth, cfg.max_depth, cfg.edge_jump)
+        n_valid = int(np.count_nonzero(valid))
+        if n_valid == 0:
+            self.no_depth += 1
+            log.info("frame %d has no valid depth: skipped", position)
+            return
+        if n_valid < cfg.min_view_points:
+            log.info("frame %d has only %d valid pixels: skipped", position, n_valid)
+            return
+        if self.mode is None:
+            self.mode = _mode(frame, cfg)
+        initial = np.eye(4)
+        if self.mode == "poses":
+            if frame.pose is None:
+                log.warning("frame %d has no pose unlike the first: skipped", position)
+                return
+            pose = np.asarray(frame.pose, dtype=np.float64)
+            if self.first_pose_inv is None:
+                self.first_pose_inv = np.linalg.inv(pose)
+            initial = self.first_pose_inv @ pose
+        if self.mode == "turntable" and frame.turntable_deg is None:
+            log.warning("frame %d has no turntable angle unlike the first: skipped", position)
+            return
+        rays = self._rays(frame)
+        camera = initial[:3, 3]
+        if self.plane is None:
+            self._find_plane(backproject(depth, frame.intrinsics, rays=rays, mask=valid), initial)
+        elif self.mode == "poses":
+            initial = self._level(backproject(depth, frame.intrinsics, rays=rays, mask=valid),
+                                  initial)  # fmt: skip
+            camera = initial[:3, 3]
+        # Crop in the image first (heights are z times a per-pixel factor), loosely, so that
+        # only object pixels are back-projected; the exact cut is made on averaged points.
+        n_cam = initial[:3, :3].T @ self.plane.normal
+        d_cam = float(self.plane.normal @ camera) + self.plane.offset
+        h = depth * (rays @ n_cam.astype(np.float32)) + np.float32(d_cam)
+        with np.errstate(invalid="ignore"):
+            keep = valid & (h > 0.5 * self.clearance) & (h < cfg.max_height)
+        pts = _transform(backproject(depth, frame.intrinsics, rays=rays, mask=keep), initial)
+        pts = _voxel(pts, cfg.view_voxel)
+        h = self.plane.heights(pts)
+        pts = pts[(h > self.clearance) & (h < cfg.max_height)]
+        coords = self.plane.to_2d(pts)
+        if self.centre2d is not None:
+            near = np.linalg.norm(coords - self.centre2d, axis=1) < cfg.max_radius
+            pts, coords = pts[near], coords[near]
+        blob = footprint_component(coords, cfg.component_cell, cfg.component_min_points,
+                                   self.centre2d)  # fmt: skip
+        pts = pts[blob]
+        if len(pts) < cfg.min_view_points:
+            log.info("frame %d: %d object points left after the crops: skipped", position, len(pts))
+            return
+        if self.centre2d is None:
+            self.centre2d = self._first_centre(coords[blob])
+        reg_pts, reg_nrm = _registration_copy(pts, camera, cfg.register_voxel)
+        sights = camera - pts
+        sights /= np.linalg.norm(sights, axis=1, keepdims=True)
+        angle = None if frame.turntable_deg is None else float(frame.turntable_deg)
+        self.views.append(
+            ViewCloud(position, frame.index, pts, sights.astype(np.float32), reg_pts, reg_nrm,
+                      initial, angle)
+        )  # fmt: skip
+
+    def _level(self, raw: np.ndarray, initial: np.ndarray) -> np.ndarray:
+        """Correct a recorded pose so that this view's own disc plane lies on the common one.
+
+        raw: (N, 3) camera-frame points. The disc seen by this view is found again (RANSAC)
+        within ``level_window`` of where the pose puts the common plane; the correction tilts
+        it about its point below the first guess of the axis and lifts it along the normal,
+        fixing tilt and height of the pose.
+        Returns the corrected (4, 4) initial transform (unchanged when no disc is found).
+        """
+        cfg = self.config
+        pts = _voxel(_transform(raw, initial), cfg.plane_voxel)
+        band = pts[np.abs(self.plane.heights(pts)) < cfg.level_window]
+        if len(band) < 50:
+            return initial
+        plane, inliers = fit_plane(band, cfg.plane_distance, cfg.plane_iterations, initial[:3, 3])
+        normal, offset = plane.normal, plane.offset
+        tilt_deg = math.degrees(math.acos(min(1.0, float(normal @ self.plane.normal))))
+        if inliers.sum() < 50 or tilt_deg > cfg.level_max_deg:
+            log.info("view's disc not found near the recorded pose (tilt %.1f deg)", tilt_deg)
+            return initial
+        near = band[inliers]
+        pivot = self.plane.from_2d(self.centre2d) if self.centre2d is not None else near.mean(0)
+        pivot = pivot - (pivot @ normal + offset) * normal
+        tilt = rotation_between(normal, self.plane.normal)
+        fix = np.eye(4)
+        fix[:3, :3] = tilt
+        fix[:3, 3] = pivot - tilt @ pivot
+        fix[:3, 3] -= (self.plane.heights(pivot[None])[0]) * self.plane.normal
+        return fix @ initial
+
+    def _find_plane(self, raw: np.ndarray, initial: np.ndarray) -> None:
+        """The disc plane (and rim) from the first view's points ``raw`` (N, 3), camera frame."""
+        cfg = self.config
+        pts = _transform(raw, initial)
+        coarse = _voxel(pts, cfg.plane_voxel)
+        self.plane, inliers = fit_plane(
+            coarse, cfg.plane_distance, cfg.plane_iterations, initial[:3, 3]
+        )
+        self.clearance = max(cfg.plane_clearance, 3.0 * self.plane.noise)
+        self.disc = disc_circle(self.plane.to_2d(coarse[inliers]))
+
+    def _first_centre(self, footprint: np.ndarray) -> np.ndarray:
+        """First guess of the axis: the disc's centre, else the middle of the object's footprint.
+
+        footprint: (M, 2) in-plane coordinates of the first view's object points. The disc
+        circle counts when the footprint lies mostly on it and it is not much bigger than
+        ``max_radius`` (a table in the plane would make a huge, wrong circle).
+        """
+        middle = np.median(footprint, axis=0)
+        if self.disc is not None:
+            centre, radius, rms = self.disc
+            on_disc = np.mean(np.linalg.norm(footprint - centre, axis=1) < radius)
+            if radius <= self.config.max_radius and rms < 0.1 * radius and on_disc > 0.9:
+                return centre
+            log.info("disc rim fit rejected (radius %.3f m, rms %.4f m): using the footprint",
+                     radius, rms)  # fmt: skip
+        return middle
+
+
+def _register(acc: _Views, centre: np.ndarray, config: FusionConfig, progress) -> Registration:
+    views, plane = acc.views, acc.plane
+    if len(views) < 2:
+        return Registration([np.eye(4)], None, 0, {})
+    if acc.mode == "turntable":
+        return turntable_registration(views, plane, centre, config)
+    if acc.mode == "poses":
+        transforms = [np.eye(4) for _ in views]
+        figures: dict[str, object] = {}
+        if config.refine_poses and config.refine_iterations > 0:
+            middle = np.mean(views[0].reg_points, axis=0)
+            transforms, figures = refine_rigid(views, transforms, middle, config)
+        axis = axis_from_motions([t @ v.initial for t, v in zip(transforms, views)], plane)
+        return Registration(transforms, axis, 0, figures)
+    return pose_graph_registration(views, plane, centre, config, progress=progress)
+
+
+def _quality(views: list[ViewCloud], transforms: list[np.ndarray], distance: float) -> list:
+    clouds = [v.cloud() for v in views]
+    out = []
+    for k in range(len(views)):
+        j = k - 1 if k > 0 else 1
+        if j >= len(views):
+            out.append((1.0, 0.0))
+            continue
+        rel = np.linalg.inv(transforms[j]) @ transforms[k]
+        out.append(evaluate_pair(clouds[k], clouds[j], rel, distance))
+    return out
+
+
+def _rotation_errors(
+    views: list[ViewCloud], finals: list[np.ndarray], truth: Sequence[np.ndarray] | None, read: int
+) -> list[float | None]:
+    if truth is None:
+        return [None] * len(views)
+    truth = [np.asarray(t, dtype=np.float64) for t in truth]
+    if len(truth) < read or any(t.shape != (4, 4) for t in truth):
+        raise FusionError(
+            f"true_poses must hold one 4x4 pose per frame read ({read}), got {len(truth)}"
+        )
+    first = np.linalg.inv(truth[views[0].position])
+    first_est = np.linalg.inv(finals[0])
+    errors: list[float | None] = []
+    for v, f in zip(views, finals):
+        rel = first @ truth[v.position]
+        est = first_est @ f
+        errors.append(rotation_angle_deg(est[:3, :3].T @ rel[:3, :3]))
+    return errors
+
+
+def fuse(
+    frames: Iterable[DepthFrame],
+    config: FusionConfig | None = None,
+    progress: Progress | None = None,
+    true_poses: Sequence[np.ndarray] | None = None,
+) -> FusedCloud:
+    """Fuse turntable views into one cloud of about ``config.points_target`` points.
+
+    Args:
+        frames: the recording's frames, consumed once, lazily (only each view's reduced cloud
+            is kept).
+        config: fusion settings (default :class:`FusionConfig`).
+        progress: called as ``progress(task, done, total)``; total is 0 when unknown.
+        true_poses: optional (4, 4) camera-to-world pose of each frame read, in reading
+            order, to report each view's rotation error.
+
+    Registration uses, in order of preference, the frames' poses (refined by ICP and a pose
+    graph), their turntable angles (ICP only locates the axis), or ICP between neighbouring
+    views with loop closure over the revolution.
+
+    Raises:
+        FusionError: no frames, no valid depth, too few object points, bad ``true_poses``.
+    """
+    config = config or FusionConfig()
+    total = len(frames) if hasattr(frames, "__len__") else 0
+    acc = _Views(config)
+    seconds: dict[str, float] = {}
+    start = time.perf_counter()
+    read = 0
+    for position, frame in enumerate(frames):
+        read = position + 1
+        acc.add(_check_frame(frame, position), position)
+        if progress is not None:
+            progress("fuse views", read, total)
+    seconds["views"] = time.perf_counter() - start
+    if read == 0:
+        raise FusionError("no frames to fuse")
+    if acc.no_depth == read:
+        raise FusionError(f"all {read} frames have no valid depth")
+    if not acc.views:
+        raise FusionError(
+            f"too few object points in every one of {read} frames after removing the turntable "
+            f"plane and clutter (< {config.min_view_points} per view)"
+        )
+    plane = acc.plane
+    views = acc.views
+    centre = plane.from_2d(acc.centre2d)
+
+    t0 = time.perf_counter()
+    registration = _register(acc, centre, config, progress)
+    seconds["register"] = time.perf_counter() - t0
+    axis_point = registration.axis_point if registration.axis_point is not None else centre
+    turn = 0.0
+    if acc.mode == "turntable":
+        turn = registration.turn_sign * float(views[0].turntable_deg or 0.0)
+    out = output_transform(plane, axis_point, np.array([1.0, 0.0, 0.0]), turn)
+
+    t0 = time.perf_counter()
+    moved = [out @ t for t in registration.transforms]
+    points, normals, counts = merge_views(
+        [_transform(v.points, m) for v, m in zip(views, moved)],
+        [v.sights @ m[:3, :3].T.astype(np.float32) for v, m in zip(views, moved)],
+        config,
+    )
+    seconds["merge"] = time.perf_counter() - t0
+    if len(points) < MIN_POINTS:
+        raise FusionError(
+            f"only {len(points)} points left after merging {len(views)} views (< {MIN_POINTS})"
+        )
+
+    finals = [t @ v.initial for t, v in zip(registration.transforms, views)]
+    quality = _quality(views, registration.transforms, config.icp_distance)
+    errors = _rotation_errors(views, finals, true_poses, read)
+    reports = [
+        ViewRegistration(v.index, fit, rmse, err)
+        for v, (fit, rmse), err in zip(views, quality, errors)
+    ]
+    seconds["total"] = time.perf_counter() - start
+    known = [e for e in errors if e is not None]
+    figures: dict[str, object] = {
+        "mode": acc.mode,
+        "unit": "m",
+        "plane_normal": plane.normal.tolist(),
+        "plane_noise_m": plane.noise,
+        "plane_clearance_m": acc.clearance,
+        "axis_point": np.asarray(axis_point).tolist(),
+        "axis_from_motion": registration.axis_point is not None,
+        "turn_sign": registration.turn_sign,
+        "points": counts,
+        "fitness_mean": float(np.mean([r.fitness for r in reports])),
+        "rmse_mean_m": float(np.mean([r.rmse for r in reports])),
+        "rotation_error_mean_deg": float(np.mean(known)) if known else None,
+        "rotation_error_max_deg": float(np.max(known)) if known else None,
+        "seconds": seconds,
+        **registration.figures,
+    }
+    log.info("fused %d of %d frames (%s) into %d points", len(views), read, acc.mode, len(points))
+    return FusedCloud(
+        points=points,
+        normals=normals,
+        transform=out @ finals[0],
+        views=reports,
+        frames_read=read,
+        frames_used=len(views),
+        figures=figures,
+    )

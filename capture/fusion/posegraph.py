@@ -1,0 +1,176 @@
+"""Registration without turntable angles: neighbour ICP, loop closure, Open3D pose graph."""
+
+from __future__ import annotations
+
+import itertools
+import logging
+
+import numpy as np
+
+from capture.fusion.config import FusionConfig
+from capture.fusion.refine import refine_turns
+from capture.fusion.register import (
+    PairResult,
+    Registration,
+    ViewCloud,
+    _wrap,
+    azimuths,
+    icp_pair,
+    sample_rows,
+    scan_turn,
+)
+from capture.fusion.turntable import (
+    Plane,
+    axis_from_motions,
+    rotation_about_axis,
+    signed_turn_deg,
+)
+
+log = logging.getLogger(__name__)
+
+_SCAN_SAMPLES = 300
+"""Points of the source view scored per candidate turn: enough to rank turns, cheap to query."""
+
+
+class _Scanner:
+    """Turn searches between views about the first-guess axis (see :func:`scan_turn`)."""
+
+    def __init__(self, views: list[ViewCloud], plane: Plane, centre: np.ndarray, cap: float):
+        from scipy.spatial import cKDTree
+
+        self.trees = [cKDTree(v.reg_points) for v in views]
+        self.samples = [sample_rows(v.reg_points, _SCAN_SAMPLES) for v in views]
+        self.centre, self.normal, self.cap = centre, plane.normal, cap
+
+    def best(self, source: int, target: int, angles: np.ndarray) -> float:
+        """The turn (degrees) among ``angles`` that best lays view ``source`` onto ``target``."""
+        return scan_turn(
+            self.samples[source], self.trees[target], self.centre, self.normal, angles, self.cap
+        )[0]
+
+
+def _initial_turns(scanner: _Scanner, n_views: int, config: FusionConfig) -> list[float]:
+    """Turn (degrees) about the first-guess axis that best lays view k onto view k - 1.
+
+    A turntable turns one way: turns against the majority sense are searched again on the
+    majority's side only (a symmetric object can fool the first search).
+    """
+    step = config.scan_step_deg
+    full = np.arange(-config.max_step_deg, config.max_step_deg + 0.5 * step, step)
+    turns = [scanner.best(k, k - 1, full) for k in range(1, n_views)]
+    sense = np.sign(np.median(turns)) if turns else 0.0
+    if sense == 0:
+        return turns
+    half = full[np.sign(full) == sense]
+    for k, t in enumerate(turns):
+        if np.sign(t) != sense:
+            turns[k] = scanner.best(k + 1, k, half)
+    return turns
+
+
+def _loop_candidates(az: np.ndarray, limit: float) -> list[tuple[int, int]]:
+    """Pairs (j, i), j in the second half of the sequence after i, whose estimated turns
+    (degrees, (N,)) are within ``limit``; for each i only the closest j."""
+    n = len(az)
+    pairs = []
+    for i in range(n):
+        gaps = [(abs(_wrap(az[j] - az[i])), j) for j in range(i + 2, n) if j - i > n / 2]
+        gaps = [g for g in gaps if g[0] <= limit]
+        if gaps:
+            pairs.append((min(gaps)[1], i))
+    return pairs
+
+
+def pose_graph_registration(
+    views: list[ViewCloud],
+    plane: Plane,
+    centre: np.ndarray,
+    config: FusionConfig,
+    progress=None,
+) -> Registration:
+    """Register views by ICP between neighbours plus loop closures over the revolution.
+
+    Args:
+        views: the views in reading order, in the common frame after their initial guess.
+        plane: the disc plane (its normal is the turntable axis direction).
+        centre: (3,) first guess of where the axis meets the plane.
+        config: ICP and loop closure settings.
+        progress: ``progress("register", done, total)`` per ICP pair.
+    """
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    n_views = len(views)
+    clouds = [v.cloud() for v in views]
+    scanner = _Scanner(views, plane, centre, config.icp_distance)
+    turns = _initial_turns(scanner, n_views, config)
+    odometry: list[PairResult] = []
+    for k in range(1, n_views):
+        init = rotation_about_axis(centre, plane.normal, turns[k - 1])
+        odometry.append(icp_pair(clouds[k], clouds[k - 1], init, config))
+        if progress is not None:
+            progress("register", k, n_views - 1)
+    chain = [np.eye(4)]
+    for r in odometry:
+        chain.append(chain[-1] @ r.transform)
+
+    # Loop closures: views far apart in the sequence that face the camera alike again. The
+    # neighbour chain drifts (worst under heavy noise), so the search is wide and each
+    # candidate is started from a fresh turn search around the chain's estimate.
+    az = azimuths([c @ v.initial for c, v in zip(chain, views)], plane.normal)
+    steps = np.abs([_wrap(b - a) for a, b in itertools.pairwise(az)])
+    step = float(np.median(steps)) if len(steps) else 0.0
+    limit = max(config.loop_closure_deg, 1.5 * step)
+    loops: list[tuple[int, int, PairResult]] = []
+    search = np.arange(-config.loop_search_deg, config.loop_search_deg + 1e-9, config.scan_step_deg)
+    for j, i in _loop_candidates(az, limit + config.loop_search_deg):
+        guess = _wrap(float(az[j] - az[i]))
+        turn = scanner.best(j, i, guess + search)
+        r = icp_pair(clouds[j], clouds[i], rotation_about_axis(centre, plane.normal, turn), config)
+        close = abs(signed_turn_deg(r.transform, plane.normal)) <= limit
+        if r.fitness >= config.loop_min_fitness and close:
+            loops.append((j, i, r))
+
+    graph = reg.PoseGraph()
+    for pose in chain:
+        graph.nodes.append(reg.PoseGraphNode(pose))
+    for k, r in enumerate(odometry, start=1):
+        graph.edges.append(reg.PoseGraphEdge(k, k - 1, r.transform, r.information, uncertain=False))
+    for j, i, r in loops:
+        graph.edges.append(reg.PoseGraphEdge(j, i, r.transform, r.information, uncertain=True))
+    if loops:
+        option = reg.GlobalOptimizationOption(
+            max_correspondence_distance=config.icp_distance,
+            edge_prune_threshold=0.25,
+            preference_loop_closure=1.0,
+            reference_node=0,
+        )
+        reg.global_optimization(
+            graph,
+            reg.GlobalOptimizationLevenbergMarquardt(),
+            reg.GlobalOptimizationConvergenceCriteria(),
+            option,
+        )
+    poses = [np.asarray(node.pose) for node in graph.nodes]
+    first = np.linalg.inv(poses[0])
+    transforms = [first @ p for p in poses]
+    motions = [t @ v.initial for t, v in zip(transforms, views)]
+    axis_point = axis_from_motions(motions, plane, None)
+    refined: dict[str, float] = {}
+    if config.constrain_to_axis and axis_point is not None:
+        # A fixed camera sees the object only turn about the axis: keep just that turn of
+        # each estimate, dropping the tilts and shifts ICP cannot tell from noise.
+        turns_now = azimuths(transforms, plane.normal)
+        if config.refine_iterations > 0:
+            turns_now, axis_point, refined = refine_turns(
+                views, turns_now, plane, axis_point, config
+            )
+        transforms = [rotation_about_axis(axis_point, plane.normal, t) for t in turns_now]
+    log.debug("pose graph: %d views, %d loop closures", n_views, len(loops))
+    figures = {
+        "loop_closures": len(loops),
+        "odometry_fitness_mean": float(np.mean([r.fitness for r in odometry])) if odometry else 0.0,
+        "initial_turns_deg": [round(float(t), 2) for t in turns],
+        **refined,
+    }
+    return Registration(transforms, axis_point, 0, figures)
