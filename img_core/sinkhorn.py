@@ -73,7 +73,7 @@ class SinkhornConfig:
     """Epsilon of the coarse solve; its plan picks the sparse support."""
     neighbours: int = 12
     """Candidate targets kept per source (and sources per target) around the coarse plan."""
-    near_neighbours: int = 4
+    near_neighbours: int = 0
     """Candidate targets kept per source (and sources per target) around the point itself."""
 
 
@@ -227,8 +227,9 @@ def _solve(
         kernel = _kernel(x, y, f + pad_f * eps, g + pad_g * eps, eps, buffer)
         buffer = kernel
         u, v, done = _iterate(
-            lambda w, k=kernel: torch.bmm(k, w[..., None])[..., 0],
-            lambda w, k=kernel: torch.bmm(k.transpose(1, 2), w[..., None])[..., 0],
+            # Row-vector products: several times faster than bmm with a column vector.
+            lambda w, k=kernel: torch.bmm(w[:, None], k.transpose(1, 2))[:, 0],
+            lambda w, k=kernel: torch.bmm(w[:, None], k)[:, 0],
             a, b, config.iterations if last else config.stage_iterations,
             config.tolerance if last else None, config.over_relaxation if last else 1.0,
         )
@@ -337,21 +338,24 @@ def _assign(
 
 @dataclass(frozen=True)
 class _Edges:
-    """Sparse support of a plan: E (source, target) pairs in row-major (CSR) order."""
+    """Sparse support of a plan: E (source, target) pairs, in CSR order both ways round."""
 
     row: torch.Tensor  # (E,) int64 source of each pair, sorted
     col: torch.Tensor  # (E,) int64 target of each pair
     crow: torch.Tensor  # (N + 1,) int64 CSR row offsets
-    by_col: torch.Tensor  # (E,) int64 permutation to column-major order
-    ccol: torch.Tensor  # (M + 1,) int64 CSR offsets of the transpose
     cost: torch.Tensor  # (E,) float32 squared distance of each pair
+    t_row: torch.Tensor  # (E,) int64 target of each pair, sorted (the transpose's CSR)
+    t_col: torch.Tensor  # (E,) int64 source of each pair in that order
+    t_crow: torch.Tensor  # (M + 1,) int64 CSR offsets of the transpose
+    t_cost: torch.Tensor  # (E,) float32 squared distance in that order
 
 
-def _argsort(keys: torch.Tensor) -> torch.Tensor:
-    """Stable argsort; numpy on CPU, where torch.sort is several times slower for this."""
+def _sorted_unique(keys: torch.Tensor) -> torch.Tensor:
+    """Sorted distinct values of an int64 vector (numpy's sort is much faster on CPU)."""
     if keys.device.type == "cpu":
-        return torch.from_numpy(np.argsort(keys.numpy(), kind="stable"))
-    return torch.argsort(keys, stable=True)
+        ordered = np.sort(keys.numpy())
+        return torch.from_numpy(ordered[np.r_[True, ordered[1:] != ordered[:-1]]])
+    return torch.unique(keys)
 
 
 def _offsets(sorted_index: torch.Tensor, size: int) -> torch.Tensor:
@@ -366,14 +370,16 @@ def _edges(x: torch.Tensor, y: torch.Tensor, rows: torch.Tensor, cols: torch.Ten
     n, m = x.shape[0], y.shape[0]
     src = torch.arange(n, device=x.device)[:, None].expand_as(rows)
     dst = torch.arange(m, device=x.device)[:, None].expand_as(cols)
-    keys = torch.cat([(src * m + rows).flatten(), (cols * m + dst).flatten()])
-    keys = keys[_argsort(keys)]
-    keys = torch.unique_consecutive(keys)
+    keys = _sorted_unique(torch.cat([(src * m + rows).flatten(), (cols * m + dst).flatten()]))
     row, col = keys // m, keys % m
-    by_col = _argsort(col)
+    # The transpose is sorted separately (a sort of values is cheaper than an argsort) and its
+    # costs recomputed: the same floats, so the two matrices are exact transposes.
+    t_keys = _sorted_unique(col * n + row)
+    t_row, t_col = t_keys // n, t_keys % n
     return _Edges(
-        row=row, col=col, crow=_offsets(row, n), by_col=by_col,
-        ccol=_offsets(col[by_col], m), cost=(x[row] - y[col]).square().sum(1),
+        row=row, col=col, crow=_offsets(row, n), cost=(x[row] - y[col]).square().sum(1),
+        t_row=t_row, t_col=t_col, t_crow=_offsets(t_row, m),
+        t_cost=(x[t_col] - y[t_row]).square().sum(1),
     )
 
 
@@ -397,14 +403,13 @@ def _solve_sparse(
     n, m = a.shape[0], b.shape[0]
     f = torch.full_like(a, -math.inf).scatter_reduce_(
         0, edges.row, g[edges.col] - edges.cost, reduce="amax").neg_()  # as in _solve
-    rows_t = edges.row[edges.by_col]
     iterations = 0
     for stage, eps in enumerate(epsilons):
         last = stage == len(epsilons) - 1
         logk = (f[edges.row] + g[edges.col] - edges.cost) / eps
-        kernel = logk.clamp_(min=-80.0, max=60.0).exp_()
-        mat = _csr(edges.crow, edges.col, kernel, (n, m))
-        mat_t = _csr(edges.ccol, rows_t, kernel[edges.by_col], (m, n))
+        mat = _csr(edges.crow, edges.col, logk.clamp_(min=-80.0, max=60.0).exp_(), (n, m))
+        logk = (f[edges.t_col] + g[edges.t_row] - edges.t_cost) / eps
+        mat_t = _csr(edges.t_crow, edges.t_col, logk.clamp_(min=-80.0, max=60.0).exp_(), (m, n))
         u, v, done = _iterate(
             lambda w, k=mat: (k @ w[:, None])[:, 0],
             lambda w, k=mat_t: (k @ w[:, None])[:, 0],
