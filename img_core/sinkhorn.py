@@ -73,7 +73,7 @@ class SinkhornConfig:
     """Epsilon of the coarse solve; its plan picks the sparse support."""
     neighbours: int = 12
     """Candidate targets kept per source (and sources per target) around the coarse plan."""
-    near_neighbours: int = 0
+    near_neighbours: int = 2
     """Candidate targets kept per source (and sources per target) around the point itself."""
 
 
