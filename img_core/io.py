@@ -29,7 +29,7 @@ def read_points(path: str | Path) -> np.ndarray:
         if suffix == ".obj":
             pts = _obj_vertices(p)
         elif suffix in (".xyz", ".xyzn", ".pts"):
-            pts = np.loadtxt(p, ndmin=2, comments=("#", "//"))[:, :3]
+            pts = _text_points(p)
         elif suffix in (".off", ".stl"):
             import trimesh
 
@@ -149,3 +149,13 @@ def atomic_outputs(outdir: str | Path) -> Iterator[Path]:
             item.replace(out / item.name)
     finally:
         shutil.rmtree(stage, ignore_errors=True)
+
+
+def _text_points(path: Path) -> np.ndarray:
+    """XYZ-style text: whitespace-separated columns, the first three are x y z."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # numpy warns on empty files; we raise
+        data = np.loadtxt(path, ndmin=2, comments=("#", "//"))
+    return data[:, :3] if data.size else np.zeros((0, 3))

@@ -1,0 +1,81 @@
+"""``img-capture --points``: a real (small) iMG run, and bad input that writes nothing."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from capture.cli import main
+from img_core.io import read_mesh, write_points_ply
+from img_core.metrics import point_to_mesh
+from img_core.reference import icosphere_reference
+
+
+def _ellipsoid_points(n: int = 600, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return d * np.array([0.06, 0.04, 0.03]) + np.array([0.2, -0.1, 0.05])
+
+
+def test_points_run_writes_isomorphic_mesh_and_report(tmp_path: Path) -> None:
+    cloud = tmp_path / "ellipsoid.ply"
+    pts = _ellipsoid_points()
+    write_points_ply(cloud, pts)
+    out = tmp_path / "out"
+    rc = main(["--points", str(cloud), "-o", str(out), "--ref-vertices", "642",
+               "--stages", "global,coarse", "--epochs-scale", "0.15", "-q"])
+    assert rc == 0
+    v, f = read_mesh(out / "mesh.ply")
+    ref = icosphere_reference(642)
+    assert v.shape == (642, 3)
+    np.testing.assert_array_equal(f, ref.faces)
+    report = json.loads((out / "report.json").read_text())
+    assert report["input_points"] == 600
+    assert report["reference_vertices"] == 642 and report["reference_faces"] == 1280
+    assert [s["name"] for s in report["stages"]] == ["global", "coarse"]
+    assert all(s["seconds"] > 0 for s in report["stages"])
+    # The mesh is in the input's units and frame, and hugs the cloud (semi-axes 30-60 mm).
+    d = point_to_mesh(pts, v, f)
+    assert d.mean() < 0.004
+    assert report["pm_distance_cloud_to_mesh"] == pytest.approx(d.mean(), rel=1e-3)
+    assert not list(tmp_path.glob(".out.partial-*"))
+
+
+@pytest.mark.parametrize(
+    ("content", "suffix", "message"),
+    [
+        (None, ".ply", "not found"),
+        (b"", ".xyz", "no points|cannot read"),
+        (b"1 2 3\n" * 50, ".xyz", "at least 100"),
+        (b"nan 1 2\n" + b"1 2 3\n4 5 6\n" * 100, ".xyz", "NaN"),
+        (b"garbage", ".las", "unsupported"),
+        (b"v 1 2 x\n", ".obj", "malformed"),
+    ],
+)
+def test_bad_clouds_give_one_line_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], content: bytes | None, suffix: str,
+    message: str,
+) -> None:
+    path = tmp_path / f"cloud{suffix}"
+    if content is not None:
+        path.write_bytes(content)
+    out = tmp_path / "out"
+    rc = main(["--points", str(path), "-o", str(out), "-q"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 1
+    assert err.startswith("error: ") and "\n" not in err
+    import re
+
+    assert re.search(message, err)
+    assert not out.exists()
+
+
+def test_bad_reference_size(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    cloud = tmp_path / "c.ply"
+    write_points_ply(cloud, _ellipsoid_points())
+    assert main(["--points", str(cloud), "-o", str(tmp_path / "o"), "--ref-vertices", "1000"]) == 1
+    assert "10*n^2+2" in capsys.readouterr().err
