@@ -12,7 +12,7 @@ Layout read (``rgb.mp4`` and ``imu.csv`` are ignored):
 
 Pixels whose confidence is below ``SourceOptions.min_confidence`` are dropped. The RGB size is
 ``SourceOptions.extra["rgb_size"]`` when given, else the ARKit video size whose centre is
-nearest the principal point.
+nearest the principal point (else twice the principal point).
 """
 
 from __future__ import annotations
@@ -125,13 +125,13 @@ def rgb_size_for(k: np.ndarray, options: SourceOptions) -> tuple[int, int]:
     cx, cy = k[0, 2], k[1, 2]
     best = min(ARKIT_VIDEO_SIZES, key=lambda s: abs(2 * cx - s[0]) + abs(2 * cy - s[1]))
     if abs(2 * cx - best[0]) > 0.1 * best[0] or abs(2 * cy - best[1]) > 0.1 * best[1]:
+        # Not an ARKit video size: assume the principal point is at the image centre.
+        guess = (round(2 * cx + 1), round(2 * cy + 1))
         log.warning(
-            "camera_matrix.csv principal point (%.0f, %.0f) is far from the centre of "
-            "%dx%d; pass rgb_size if the intrinsics look wrong",
-            cx,
-            cy,
-            *best,
+            "camera_matrix.csv fits no ARKit video size; assuming %dx%d (set rgb_size if wrong)",
+            *guess,
         )
+        return guess
     return best
 
 

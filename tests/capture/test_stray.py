@@ -97,3 +97,11 @@ def test_malformed_folders(stray, tmp_path):
     odo.write_text("timestamp, frame, x, y, z, qx, qy, qz, qw\n0.0, 0, 0, 0, 0, 0, 0, 0, 0\n")
     with pytest.raises(RecordingError, match="quaternion is all zeros"):
         read_odometry(odo)
+
+
+def test_rgb_size_of_an_unusual_video_is_guessed_from_the_principal_point(tmp_path):
+    frames = scan_frames()[:2]
+    folder = write_stray(frames, tmp_path / "odd", rgb_size=(1024, 768))
+    read = _read(folder)
+    k, want = read[0].intrinsics, frames[0].intrinsics
+    np.testing.assert_allclose([k.fx, k.fy, k.cx, k.cy], [want.fx, want.fy, want.cx, want.cy])
