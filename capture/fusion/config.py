@@ -23,6 +23,8 @@ class FusionConfig:
     """Voxel size each view is averaged to before registration (m)."""
     register_voxel: float = 0.004
     """Voxel size of the sparser copy of each view that registration works on (m)."""
+    adapt_to_noise: bool = True
+    """Coarsen voxels and widen ICP when the disc shows more depth noise (2 sigma, 3 sigma)."""
     plane_voxel: float = 0.005
     """Voxel size of the first view when fitting the turntable plane (m)."""
     plane_distance: float = 0.004

@@ -6,7 +6,7 @@ import logging
 import math
 import time
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -64,7 +64,8 @@ class FusedCloud:
     ``points``: (N, 3) float64 metres in the output frame: origin where the turntable axis meets
     the disc, +z up the axis, +x the first camera's x axis laid on the disc (turned back to the
     turntable's angle 0 when angles are known). ``normals``: (N, 3) float64 unit or None.
-    ``transform``: (4, 4) camera coordinates of the first used frame -> output frame.
+    ``transform``: (4, 4) camera coordinates of the first used frame (``reference``, its
+    position among the frames read; 0 unless leading frames were unusable) -> output frame.
     """
 
     points: np.ndarray
@@ -74,6 +75,7 @@ class FusedCloud:
     frames_read: int
     frames_used: int
     figures: dict[str, object] = field(default_factory=dict)
+    reference: int = 0
 
 
 def _transform(points: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -97,6 +99,23 @@ def _registration_copy(
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * voxel, max_nn=30))
     pcd.orient_normals_towards_camera_location(camera)
     return np.asarray(pcd.points).copy(), np.asarray(pcd.normals).copy()
+
+
+def adapted(config: FusionConfig, noise: float) -> FusionConfig:
+    """``config`` with voxel sizes and ICP distance no finer than the depth noise allows.
+
+    noise: (m) 1 sigma of single pixels' depth. A voxel much smaller than the noise slices
+    the noisy shell of a surface instead of averaging across it, and ICP needs to reach past
+    the noise of two views.
+    """
+    view = max(config.view_voxel, 2.0 * noise)
+    return replace(
+        config,
+        view_voxel=view,
+        register_voxel=max(config.register_voxel, view),
+        merge_voxel=max(config.merge_voxel, noise),
+        icp_distance=max(config.icp_distance, 3.0 * noise),
+    )
 
 
 def _mode(frame: DepthFrame, config: FusionConfig) -> str:
@@ -129,6 +148,7 @@ class _Views:
         self.first_pose_inv: np.ndarray | None = None
         self.no_depth = 0
         self._ray_cache: tuple[object, np.ndarray] | None = None
+        self.pixel_noise = 0.0
 
     def _rays(self, frame: DepthFrame) -> np.ndarray:
         if self._ray_cache is None or self._ray_cache[0] != frame.intrinsics:
@@ -241,6 +261,12 @@ class _Views:
         )
         self.clearance = max(cfg.plane_clearance, 3.0 * self.plane.noise)
         self.disc = disc_circle(self.plane.to_2d(coarse[inliers]))
+        # Single pixels' noise on the disc: 1.4826 MAD of their heights near the plane.
+        h = self.plane.heights(pts[:: max(1, len(pts) // 50000)])
+        near = h[np.abs(h) < 3.0 * cfg.plane_distance]
+        self.pixel_noise = float(1.4826 * np.median(np.abs(near))) if len(near) else 0.0
+        if cfg.adapt_to_noise:
+            self.config = adapted(cfg, self.pixel_noise)
 
     def _first_centre(self, footprint: np.ndarray) -> np.ndarray:
         """First guess of the axis: the disc's centre, else the middle of the object's footprint.
@@ -326,9 +352,10 @@ def fuse(
         true_poses: optional (4, 4) camera-to-world pose of each frame read, in reading
             order, to report each view's rotation error.
 
-    Registration uses, in order of preference, the frames' poses (refined by ICP and a pose
-    graph), their turntable angles (ICP only locates the axis), or ICP between neighbouring
-    views with loop closure over the revolution.
+    Registration uses, in order of preference, the frames' poses (refined by a joint
+    multi-view ICP), their turntable angles (ICP only locates the axis), or ICP between
+    neighbouring views with loop closure over the revolution and a pose graph, then a joint
+    refinement of the turns.
 
     Raises:
         FusionError: no frames, no valid depth, too few object points, bad ``true_poses``.
@@ -356,6 +383,7 @@ def fuse(
         )
     plane = acc.plane
     views = acc.views
+    config = acc.config  # adapted to the noise seen on the disc
     centre = plane.from_2d(acc.centre2d)
 
     t0 = time.perf_counter()
@@ -395,6 +423,9 @@ def fuse(
         "plane_normal": plane.normal.tolist(),
         "plane_noise_m": plane.noise,
         "plane_clearance_m": acc.clearance,
+        "depth_noise_m": acc.pixel_noise,
+        "view_voxel_m": config.view_voxel,
+        "icp_distance_m": config.icp_distance,
         "axis_point": np.asarray(axis_point).tolist(),
         "axis_from_motion": registration.axis_point is not None,
         "turn_sign": registration.turn_sign,
@@ -415,4 +446,5 @@ def fuse(
         frames_read=read,
         frames_used=len(views),
         figures=figures,
+        reference=views[0].position,
     )

@@ -39,29 +39,57 @@ def view_support(points: np.ndarray, labels: np.ndarray, radius: float) -> np.nd
     return np.maximum(a, b) - 1
 
 
-def project_to_surface(
-    points: np.ndarray, normals: np.ndarray, neighbours: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """Move each point onto the plane fitted to its neighbourhood: sensor noise off the surface.
+_SPAN = 6.0
+"""Neighbourhood radius wanted, in RMS residuals of the local plane fits."""
 
-    points: (N, 3) float64; normals: (N, 3) float64, only to orient the fitted normals.
-    Each point is projected onto the least-squares plane of its ``neighbours`` nearest points
-    (itself included). Returns the projected points and the fitted unit normals, both (N, 3).
+
+def _local_planes(tree, cloud: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.ndarray, ...]:
+    """Least-squares planes of each query's k nearest cloud points.
+
+    Returns centroids (Q, 3), unit normals (Q, 3), RMS residuals (Q,) and the distance to the
+    k-th neighbour (Q,).
+    """
+    dist, idx = tree.query(queries, k=k)
+    nb = cloud[idx]  # (Q, k, 3)
+    centre = nb.mean(axis=1)
+    rel = nb - centre[:, None, :]
+    vals, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", rel, rel))
+    rms = np.sqrt(np.maximum(vals[:, 0], 0.0) / k)
+    return centre, vecs[:, :, 0], rms, dist[:, -1]
+
+
+def project_to_surface(
+    queries: np.ndarray,
+    cloud: np.ndarray,
+    sights: np.ndarray,
+    neighbours: int,
+    max_neighbours: int = 256,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Move each query point onto the plane fitted to its neighbourhood in ``cloud``.
+
+    queries: (Q, 3) float64, the points to place (e.g. a sample of ``cloud``); cloud: (N, 3)
+    float64 the dense noisy surface; sights: (Q, 3) directions that orient the fitted
+    normals (towards a camera that saw the point). Each query goes onto the least-squares
+    plane of its ``neighbours`` nearest cloud points. When those fits show noise thicker than
+    a sixth of the neighbourhood's radius, a plane cannot average it away, so the
+    neighbourhood grows (up to ``max_neighbours``) to span six RMS residuals (which
+    understate the noise). Returns the moved queries and unit normals, both (Q, 3).
     """
     from scipy.spatial import cKDTree
 
-    k = min(neighbours, len(points))
-    if k < 4:
-        return points, normals
-    _, idx = cKDTree(points).query(points, k=k)
-    nb = points[idx]  # (N, k, 3)
-    centre = nb.mean(axis=1)
-    rel = nb - centre[:, None, :]
-    _, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", rel, rel))
-    fitted = vecs[:, :, 0]  # eigenvector of the smallest eigenvalue
-    fitted *= np.where(np.einsum("ni,ni->n", fitted, normals) < 0, -1.0, 1.0)[:, None]
-    offset = np.einsum("ni,ni->n", points - centre, fitted)
-    return points - offset[:, None] * fitted, fitted
+    k = min(neighbours, len(cloud))
+    if k < 4 or len(queries) == 0:
+        return queries, sights
+    tree = cKDTree(cloud)
+    centre, fitted, rms, reach = _local_planes(tree, cloud, queries, k)
+    noise, radius = float(np.median(rms)), float(np.median(reach))
+    if noise > 0 and _SPAN * noise > radius:
+        grown = min(max_neighbours, len(cloud), int(np.ceil(k * (_SPAN * noise / radius) ** 2)))
+        if grown > k:
+            centre, fitted, _, _ = _local_planes(tree, cloud, queries, grown)
+    fitted = fitted * np.where(np.einsum("ni,ni->n", fitted, sights) < 0, -1.0, 1.0)[:, None]
+    offset = np.einsum("ni,ni->n", queries - centre, fitted)
+    return queries - offset[:, None] * fitted, fitted
 
 
 def merge_views(
@@ -98,13 +126,9 @@ def merge_views(
     if len(pcd.points) > config.outlier_neighbors:
         pcd, _ = pcd.remove_statistical_outlier(config.outlier_neighbors, config.outlier_std)
     counts["inliers"] = len(pcd.points)
-    smooth, fitted = project_to_surface(
-        np.asarray(pcd.points), np.asarray(pcd.normals), config.surface_neighbors
-    )
-    if config.smooth_surface:
-        pcd.points = o3d.utility.Vector3dVector(smooth)
-    pcd.normals = o3d.utility.Vector3dVector(fitted)
+    dense = np.asarray(pcd.points).copy()
     if len(pcd.points) > config.points_target:
+        # Sample first, then fit: only the kept points need a (possibly large) neighbourhood.
         pcd = pcd.farthest_point_down_sample(config.points_target)
     else:
         log.warning(
@@ -112,6 +136,12 @@ def merge_views(
             len(pcd.points),
             config.points_target,
         )
+    smooth, fitted = project_to_surface(
+        np.asarray(pcd.points), dense, np.asarray(pcd.normals), config.surface_neighbors
+    )
+    if config.smooth_surface:
+        pcd.points = o3d.utility.Vector3dVector(smooth)
+    pcd.normals = o3d.utility.Vector3dVector(fitted)
     out_pts = np.asarray(pcd.points, dtype=np.float64).copy()
     out_nrm = None
     if config.normals and pcd.has_normals():
