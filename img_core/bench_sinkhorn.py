@@ -30,13 +30,16 @@ def _exact(x: torch.Tensor, y: torch.Tensor) -> float:
     return float(d[rows, cols].mean())
 
 
-def _ms(call: Callable[[], object], repeat: int) -> float:
-    times = []
+def _ms(call: Callable[[], object], repeat: int) -> str:
+    """'wall/cpu' median milliseconds; CPU time (all threads) is the fairer figure on a
+    machine shared with other jobs."""
+    wall, cpu = [], []
     for _ in range(repeat):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         call()
-        times.append(time.perf_counter() - start)
-    return 1e3 * float(np.median(times))
+        wall.append(time.perf_counter() - start)
+        cpu.append(time.process_time() - start_cpu)
+    return f"{1e3 * np.median(wall):.0f}/{1e3 * np.median(cpu):.0f}"
 
 
 def _sphere(n: int, gen: torch.Generator) -> torch.Tensor:
@@ -74,9 +77,9 @@ def _pairs(n: int, gen: torch.Generator) -> list[tuple[str, torch.Tensor, torch.
 
 
 def _global_rows(config: SinkhornConfig, n: int, repeat: int, gen: torch.Generator) -> list[str]:
-    header = (f"{'pair (N=M=' + str(n) + ')':<22} {'cold ms':>8} {'it':>4} {'warm ms':>8} "
+    header = (f"{'pair (N=M=' + str(n) + ')':<22} {'cold ms':>9} {'it':>4} {'warm ms':>9} "
               f"{'it':>4} {'exact':>7} {'plan':>6} {'argmax':>6} {'hard':>6} {'warm':>6} "
-              f"{'dense ms':>8}")
+              f"{'dense ms':>10}")
     rows = [header, "-" * len(header)]
     argmax_only = dataclasses.replace(config, one_to_one=False)
     dense = dataclasses.replace(config, dense_limit=n * n)
@@ -89,17 +92,17 @@ def _global_rows(config: SinkhornConfig, n: int, repeat: int, gen: torch.Generat
         dense_ms = _ms(lambda x=x, y=y: match(x, y, dense), 1)
         exact = _exact(x, y)
         rows.append(
-            f"{name:<22} {cold_ms:8.1f} {cold.state.iterations:4d} {warm_ms:8.1f} "
+            f"{name:<22} {cold_ms:>9} {cold.state.iterations:4d} {warm_ms:>9} "
             f"{warm.state.iterations:4d} {exact:7.4f} "
             f"{plan_cost(x, y, cold.state, config) / exact:6.3f} "
             f"{match(x, y, argmax_only).cost / exact:6.3f} {cold.cost / exact:6.3f} "
-            f"{warm.cost / _exact(moved, y):6.3f} {dense_ms:8.1f}"
+            f"{warm.cost / _exact(moved, y):6.3f} {dense_ms:>10}"
         )
     return rows
 
 
 def _batched_rows(config: SinkhornConfig, repeat: int, gen: torch.Generator) -> list[str]:
-    header = f"{'local problems':<22} {'batched ms':>10} {'hard/exact':>10} {'loop ms':>8}"
+    header = f"{'local problems':<22} {'batched ms':>10} {'hard/exact':>10} {'loop ms':>10}"
     rows = [header, "-" * len(header)]
     for count, size in [(32, 150), (300, 30)]:
         sizes = torch.randint(int(size * 0.7), int(size * 1.3) + 1, (count,), generator=gen)
@@ -115,8 +118,8 @@ def _batched_rows(config: SinkhornConfig, repeat: int, gen: torch.Generator) -> 
         ])
         batched_ms = _ms(lambda xs=xs, ys=ys: match_batched(xs, ys, config), repeat)
         loop_ms = _ms(lambda xs=xs, ys=ys: [match(x, y, config) for x, y in zip(xs, ys)], 1)
-        rows.append(f"{f'{count} x ~{size} points':<22} {batched_ms:10.1f} {ratio:10.3f} "
-                    f"{loop_ms:8.1f}")
+        rows.append(f"{f'{count} x ~{size} points':<22} {batched_ms:>10} {ratio:10.3f} "
+                    f"{loop_ms:>10}")
     return rows
 
 
@@ -130,7 +133,8 @@ def run(n: int = 2500, repeat: int = 5, config: SinkhornConfig | None = None) ->
     lines = [
         f"img_core.sinkhorn benchmark ({note})",
         "ratios = mean pair distance / exact Euclidean assignment (scipy); plan = soft plan, "
-        "argmax = row argmax, hard = one-to-one; warm = after a 0.002 perturbation",
+        "argmax = row argmax, hard = one-to-one; warm = after a 0.002 perturbation; "
+        "times are wall/CPU ms (medians); dense = the dense solver on the same pair",
         "",
         *_global_rows(config, n, repeat, gen),
         "",

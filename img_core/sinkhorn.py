@@ -41,6 +41,7 @@ log = logging.getLogger(__name__)
 
 _MASKED = -1.0e5  # potential of padded entries: their kernel entries are negligible
 _TINY = torch.finfo(torch.float32).tiny
+_KNN_EPS = 0.5  # approximate neighbours (within 1.5x the true distances) are enough here
 
 
 @dataclass(frozen=True)
@@ -57,7 +58,7 @@ class SinkhornConfig:
     """Sinkhorn iterations at each epsilon above the final one."""
     iterations: int = 32
     """Maximum Sinkhorn iterations at the final epsilon."""
-    tolerance: float = 1e-2
+    tolerance: float = 2e-2
     """Stop when the mean absolute row-marginal error (relative to the mass) is below this."""
     over_relaxation: float = 1.8
     """Over-relaxation factor in [1, 2) of the final-epsilon iterations (1 = plain Sinkhorn)."""
@@ -74,7 +75,7 @@ class SinkhornConfig:
     neighbours: int = 12
     """Candidate targets kept per source (and sources per target) around the coarse plan."""
     near_neighbours: int = 2
-    """Candidate targets kept per source (and sources per target) around the point itself."""
+    """Candidate targets kept per source around the point itself (identity-like pairs)."""
 
 
 @dataclass(frozen=True)
@@ -91,6 +92,8 @@ class SinkhornState:
     """Normalisation scale used (original distance = normalised distance * scale)."""
     iterations: int
     """Sinkhorn iterations the solve took (all stages)."""
+    support: tuple[torch.Tensor, torch.Tensor] | None = None
+    """(E,) source and (E,) target indices of the plan's sparse support; None when dense."""
 
 
 @dataclass(frozen=True)
@@ -431,7 +434,7 @@ def _knn(points: torch.Tensor, queries: list[torch.Tensor], ks: list[int]) -> to
     for query, k in zip(queries, ks):
         k = min(k, points.shape[0])
         if k > 0:
-            _, index = tree.query(query.cpu().numpy(), k=k)
+            _, index = tree.query(query.cpu().numpy(), k=k, eps=_KNN_EPS)
             found.append(np.asarray(index, dtype=np.int64).reshape(-1, k))
     return torch.from_numpy(np.concatenate(found, axis=1)).to(points.device)
 
@@ -478,7 +481,7 @@ def _multiscale(
     from_x = plan.T @ xc / plan.sum(0)[:, None]  # (Cy, 3) where each target cell comes from
     to_x = y + (from_x - yc)[ly]
     k, near = config.neighbours, config.near_neighbours
-    edges = _edges(x, y, _knn(y, [to_y, x], [k, near]), _knn(x, [to_x, y], [k, near]))
+    edges = _edges(x, y, _knn(y, [to_y, x], [k, near]), _knn(x, [to_x], [k]))
     a = torch.ones(n, device=x.device)
     b = torch.full((m,), n / m, device=x.device)
     if g0 is None:
@@ -509,18 +512,27 @@ def _winners(
 
 
 def _edge_argmax(
-    edges: _Edges, score: torch.Tensor, allowed: torch.Tensor, n: int
+    edges: _Edges, score: torch.Tensor, rows: torch.Tensor, taken: torch.Tensor | None
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per source, the allowed edge of largest score: (N,) target (-1 if none) and value."""
-    masked = torch.where(allowed, score, -math.inf)
-    best = torch.full((n,), -math.inf, device=score.device)
-    best.scatter_reduce_(0, edges.row, masked, reduce="amax")
-    hit = allowed & (masked >= best[edges.row])
-    position = torch.arange(score.numel(), device=score.device)
-    first = torch.full((n,), score.numel(), dtype=torch.long, device=score.device)
-    first.scatter_reduce_(0, edges.row[hit], position[hit], reduce="amin")
-    found = first < score.numel()
-    target = torch.where(found, edges.col[first.clamp_max(score.numel() - 1)], -1)
+    """For each source in ``rows`` (R,), its edge of largest score whose target is not
+    ``taken`` (M,) bool: (R,) target (-1 if none) and score (-inf if none)."""
+    starts = edges.crow[rows]
+    lengths = edges.crow[rows + 1] - starts
+    owner = torch.repeat_interleave(torch.arange(rows.numel(), device=rows.device), lengths)
+    first_of_owner = torch.cumsum(lengths, 0) - lengths
+    ids = starts[owner] + torch.arange(owner.numel(), device=rows.device) - first_of_owner[owner]
+    cols = edges.col[ids]
+    values = score[ids]
+    if taken is not None:
+        values = values.masked_fill(taken[cols], -math.inf)
+    best = torch.full((rows.numel(),), -math.inf, device=score.device)
+    best.scatter_reduce_(0, owner, values, reduce="amax")
+    hit = (values >= best[owner]) & (values > -math.inf)
+    position = torch.arange(ids.numel(), device=score.device)
+    first = torch.full((rows.numel(),), ids.numel(), dtype=torch.long, device=score.device)
+    first.scatter_reduce_(0, owner[hit], position[hit], reduce="amin")
+    found = first < ids.numel()
+    target = torch.where(found, cols[first.clamp_max(max(ids.numel() - 1, 0))], -1)
     return target, best
 
 
@@ -531,8 +543,7 @@ def _assign_sparse(
     """(N,) int64 plan row argmax over the support, made one-to-one when N <= M."""
     n, m = x.shape[0], y.shape[0]
     score = f[edges.row] + g[edges.col] - edges.cost  # log plan entry (times eps)
-    allowed = torch.ones_like(score, dtype=torch.bool)
-    choice, value = _edge_argmax(edges, score, allowed, n)
+    choice, value = _edge_argmax(edges, score, torch.arange(n, device=x.device), None)
     if not one_to_one or n > m:
         return choice
     taken = torch.zeros(m, dtype=torch.bool, device=x.device)
@@ -545,12 +556,10 @@ def _assign_sparse(
         pending = pending[~won]
         if pending.numel() == 0:
             break
-        is_pending = torch.zeros(n, dtype=torch.bool, device=x.device)
-        is_pending[pending] = True
-        c, v = _edge_argmax(edges, score, is_pending[edges.row] & ~taken[edges.col], n)
-        choice[pending], value[pending] = c[pending], v[pending]
+        c, v = _edge_argmax(edges, score, pending, taken)
+        choice[pending], value[pending] = c, v
         # Sources whose candidates are all taken look at every free target.
-        stuck = pending[c[pending] < 0]
+        stuck = pending[c < 0]
         if stuck.numel() > 0:
             row = 2.0 * x[stuck] @ y.T + (g - y.square().sum(1))
             best, idx = row.masked_fill(taken[None], -math.inf).max(1)
@@ -616,12 +625,14 @@ def match(
             f, g, iterations = _solve(xb, yb, mx, my, g_init, epsilons, config)
             index = _assign(xb, yb, mx, my, f, g, config.one_to_one)[0]
             f, g = f[0], g[0]
+            support = None
         else:
             edges, f, g, iterations = _multiscale(xb[0], yb[0], g0, config)
             index = _assign_sparse(edges, xb[0], yb[0], f, g, config.one_to_one)
+            support = (edges.row, edges.col)
         cost = float((x.detach() - y.detach()[index]).norm(dim=1).mean())
     state = SinkhornState(f=f, g=g, epsilon=config.epsilon, scale=float(scale[0]),
-                          iterations=iterations)
+                          iterations=iterations, support=support)
     return Match(index=index, cost=cost, state=state)
 
 
@@ -663,7 +674,10 @@ def match_batched(
 def plan_cost(
     x: torch.Tensor, y: torch.Tensor, state: SinkhornState, config: SinkhornConfig | None = None
 ) -> float:
-    """Mean Euclidean distance under the soft plan of ``state`` (dense, float64; for checks).
+    """Mean Euclidean distance under the soft plan of ``state`` (float64; for checks).
+
+    The plan is exp((f_i + g_j - |x_i - y_j|^2) / eps) normalised to mass 1, over the sparse
+    support of a multiscale solve (its potentials mean nothing elsewhere) or over all pairs.
 
     Args:
         x: (N, 3), y: (M, 3), config: the sets and configuration the state was solved with.
@@ -671,8 +685,13 @@ def plan_cost(
     with torch.no_grad():
         xb, yb, _, _, _ = _problem(x, y, config or SinkhornConfig())
         xd, yd = xb[0].double(), yb[0].double()
-        sq = torch.cdist(xd, yd).square()
-        logp = (state.f.double()[:, None] + state.g.double()[None] - sq) / state.epsilon
-        plan = torch.softmax(logp.flatten(), 0).view_as(sq)
-        dist = torch.cdist(x.detach().double(), y.detach().double())
+        f, g = state.f.double(), state.g.double()
+        if state.support is None:
+            rows = torch.arange(len(xd)).repeat_interleave(len(yd))
+            cols = torch.arange(len(yd)).repeat(len(xd))
+        else:
+            rows, cols = state.support
+        logp = (f[rows] + g[cols] - (xd[rows] - yd[cols]).square().sum(1)) / state.epsilon
+        plan = torch.softmax(logp, 0)
+        dist = (x.detach().double()[rows] - y.detach().double()[cols]).norm(dim=1)
         return float((plan * dist).sum())

@@ -11,7 +11,14 @@ from scipy.optimize import linear_sum_assignment
 from scipy.spatial.distance import cdist
 
 from img_core.errors import InputError
-from img_core.sinkhorn import Match, SinkhornConfig, SinkhornState, match, match_batched
+from img_core.sinkhorn import (
+    Match,
+    SinkhornConfig,
+    SinkhornState,
+    match,
+    match_batched,
+    plan_cost,
+)
 
 
 def _sphere(n: int, gen: torch.Generator) -> torch.Tensor:
@@ -182,3 +189,16 @@ def test_invalid_config_raises() -> None:
         match(x, x, SinkhornConfig(scaling=1.5))
     with pytest.raises(InputError, match="epsilon"):
         match(x, x, dataclasses.replace(SinkhornConfig(), epsilon=0.0))
+
+
+@pytest.mark.parametrize("dense_limit", [10**9, 1000])
+def test_plan_cost_close_to_exact(dense_limit: int) -> None:
+    gen = torch.Generator().manual_seed(12)
+    x = _sphere(400, gen)
+    y = _sphere(400, gen) * torch.tensor([1.3, 1.0, 0.8])
+    config = SinkhornConfig(dense_limit=dense_limit)
+    result = match(x, y, config)
+    assert (result.state.support is None) == (dense_limit > 400 * 400)
+    cost = plan_cost(x, y, result.state, config)
+    exact = _exact_cost(x, y)
+    assert 0.98 * exact <= cost <= 1.1 * exact
