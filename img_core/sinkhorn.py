@@ -1,27 +1,38 @@
 """Sinkhorn correspondences between two point sets (entropic optimal transport, Cuturi 2013).
 
-Used by global mapping at every training step (N = M ~ 2,500 points) and once per local
-mesh by coarse/fine mapping (many small ragged problems, solved as one padded batch).
+Used by global mapping at every training step (N = M ~ 2,500 points: ``match``, with a warm
+start) and once per local mesh by coarse/fine mapping (many small ragged problems:
+``match_batched``, one padded dense batch with masks).
 
-Choices (measured with ``python -m img_core.bench_sinkhorn``, see its table):
+Choices, measured with ``python -m img_core.bench_sinkhorn`` (2-core shared CPU, 1 thread,
+CPU ms; 2,500 x 2,500: dense 410-540 ms, multiscale cold 43-79 ms, warm 31-54 ms; cost of the
+one-to-one match 1.002-1.032 x the exact Euclidean assignment):
 
 * Both sets are normalised jointly (same centre and scale) into the unit sphere, so ``epsilon``
-  is in units of squared normalised distance, as in the authors' reference (eps = 1e-3).
-* Cost is the squared distance. It is never stored: the stabilised kernel
-  ``exp((f_i + g_j - |x_i - y_j|^2) / eps)`` is a rank-5 matrix product followed by one in-place
-  ``exp``, i.e. two passes over one (N, M) buffer per epsilon stage.
+  is in squared normalised distance, as in the authors' reference (eps = 1e-3).
+* Cost is the squared distance (as the reference). Note the exactly W2-optimal matching is
+  itself ~2% (surfaces) to ~5% (volumes) above the Euclidean-optimal one.
 * Kernel-domain iterations (two mat-vecs each) with the potentials absorbed into the kernel at
-  every epsilon stage (Schmitzer's log-stabilisation): a log-domain iteration costs a
-  ``logsumexp`` pass (exp of N*M entries) per half-step, about 10x a mat-vec on CPU.
-* Epsilon scaling from ``epsilon_start`` down to ``epsilon`` with a few iterations per stage,
-  then iterations at the final epsilon until the row marginals are within ``tolerance``.
-* Mass is normalised so that every source has mass 1 (targets N/M): a sharp plan then has
-  entries ~1, so the absorbed kernel stays in float32 range across epsilon stages.
+  every epsilon stage (log-stabilisation); epsilon scaling by ``scaling`` with
+  ``stage_iterations`` per stage, then safeguarded over-relaxed iterations at the final
+  epsilon until the row marginals are within ``tolerance``. Mass 1 per source (N/M per
+  target) keeps a sharp plan's entries ~1, inside float32 range; exponents are clamped to
+  [-80, 60] because torch's exp has a slow path below -87.
+* Dense (N * M <= ``dense_limit``): the kernel exp((f_i + g_j - |x_i - y_j|^2) / eps) is a
+  rank-5 matrix product and an in-place exp, one (B, N, M) buffer per stage. On this CPU one
+  exp pass over 2,500^2 entries takes 15-25 ms, so dense cannot meet 50 ms for the global step.
+* Multiscale (large problems): dense Sinkhorn between cell centroids (cells of ``coarse_cell``,
+  weighted by point counts) down to ``coarse_epsilon``; each point is moved with its cell's
+  plan barycentre and its ``neighbours`` nearest points there (plus ``near_neighbours`` around
+  itself) form a sparse support (~45k pairs, both directions, CSR); the coarse potential is
+  extended to first order and the annealing goes on on the support. Random subsets instead of
+  weighted cells, or no identity candidates, lost 10-80% of the optimal pairs.
 * Warm start: only the target potential ``g`` is reused (the source set may be resampled
-  between training steps); a warm solve runs at the final epsilon only.
+  between training steps); the sparse stage then runs at the final epsilon only.
 * The match is the row argmax of the plan, then, when N <= M, a greedy fix-up makes it
   one-to-one: a target claimed by several sources keeps the one with the largest plan entry and
-  the others take their best free target, repeated until no target is claimed twice.
+  the others take their best free target, repeated until no target is claimed twice (costs
+  0-2% over the argmax). For N > M the plain row argmax is returned.
 """
 
 from __future__ import annotations
