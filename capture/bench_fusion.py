@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib
 import time
 
 import numpy as np
@@ -40,12 +41,16 @@ class Case:
     keep_poses: bool
     sensor: SensorModel
     occluder: bool
+    pose_noise_deg: float = 0.0
+    """Per-frame random rotation (1 sigma per axis, about the camera) added to the poses."""
+    pose_noise_m: float = 0.0
 
 
 CASES = (
     Case("turntable angles", True, False, SensorModel(), False),
     Case("no angles (ICP + pose graph)", False, False, SensorModel(), False),
-    Case("recorded poses (refined)", False, True, SensorModel(), False),
+    Case("exact poses (refined)", False, True, SensorModel(), False),
+    Case("noisy poses 1deg/3mm (refined)", False, True, SensorModel(), False, 1.0, 0.003),
     Case("heavy noise + occluder, angles", True, False, HEAVY_NOISE, True),
     Case("heavy noise + occluder, no angles", False, False, HEAVY_NOISE, True),
 )
@@ -68,17 +73,26 @@ def truth_distance(fused: FusedCloud, vertices: np.ndarray, faces: np.ndarray,
     return scene.compute_distance(o3d.core.Tensor(pts.astype(np.float32))).numpy()
 
 
-def strip(frames: list[DepthFrame], case: Case) -> list[DepthFrame]:
-    """The frames as a recording without angles and/or poses would give them."""
-    return [
-        dataclasses.replace(
-            f,
-            turntable_deg=f.turntable_deg if case.keep_angles else None,
-            pose=f.pose if case.keep_poses else None,
-            meta={},
-        )
-        for f in frames
-    ]
+def _shake(rng: np.random.Generator, deg: float, metres: float) -> np.ndarray:
+    """(4, 4) a small random rigid motion: odometry error of one frame."""
+    import open3d as o3d
+
+    out = np.eye(4)
+    out[:3, :3] = o3d.geometry.get_rotation_matrix_from_xyz(rng.normal(0, np.radians(deg), 3))
+    out[:3, 3] = rng.normal(0, metres, 3)
+    return out
+
+
+def strip(frames: list[DepthFrame], case: Case, rng: np.random.Generator) -> list[DepthFrame]:
+    """The frames as a recording without angles and/or poses (or with noisy ones) gives them."""
+    out = []
+    for f in frames:
+        pose = None
+        if case.keep_poses:
+            pose = f.pose @ _shake(rng, case.pose_noise_deg, case.pose_noise_m)
+        angle = f.turntable_deg if case.keep_angles else None
+        out.append(dataclasses.replace(f, turntable_deg=angle, pose=pose, meta={}))
+    return out
 
 
 def run_case(case: Case, args: argparse.Namespace, mesh: tuple[np.ndarray, np.ndarray]) -> dict:
@@ -87,12 +101,13 @@ def run_case(case: Case, args: argparse.Namespace, mesh: tuple[np.ndarray, np.nd
         occluder=case.occluder, color=False, seed=args.seed,
     )  # fmt: skip
     t0 = time.perf_counter()
-    frames = strip(list(render_turntable(*mesh, scene)), case)
+    rng = np.random.default_rng(args.seed)
+    frames = strip(list(render_turntable(*mesh, scene)), case, rng)
     render_s = time.perf_counter() - t0
     poses = true_poses(scene)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     fused = fuse(frames, FusionConfig(points_target=args.points), true_poses=poses)
-    fuse_s = time.perf_counter() - t0
+    fuse_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
     vertices = place_on_disc(mesh[0], scene.object_size)
     dist = truth_distance(fused, vertices, mesh[1], poses[0])
     errors = [v.rotation_error_deg for v in fused.views if v.rotation_error_deg is not None]
@@ -101,6 +116,7 @@ def run_case(case: Case, args: argparse.Namespace, mesh: tuple[np.ndarray, np.nd
         "mode": fused.figures["mode"],
         "render_s": render_s,
         "fuse_s": fuse_s,
+        "cpu_s": cpu_s,
         "used": f"{fused.frames_used}/{fused.frames_read}",
         "points": len(fused.points),
         "mean_mm": 1e3 * float(dist.mean()),
@@ -113,6 +129,23 @@ def run_case(case: Case, args: argparse.Namespace, mesh: tuple[np.ndarray, np.nd
     }
 
 
+COLUMNS = (
+    ("recording", -34, ("case", "<34")),
+    ("mode", -9, ("mode", "<9")),
+    ("fuse s", 6, ("fuse_s", "6.2f")),
+    ("cpu s", 5, ("cpu_s", "5.1f")),
+    ("views", 6, ("used", ">6")),
+    ("pts", 5, ("points", "5d")),
+    ("mean mm", 7, ("mean_mm", "7.3f")),
+    ("p95 mm", 6, ("p95_mm", "6.3f")),
+    ("rot mean", 8, ("rot_mean", "8.3f")),
+    ("rot max", 7, ("rot_max", "7.3f")),
+    ("fit", 5, ("fitness", "5.2f")),
+    ("zmin mm", 7, ("zmin_mm", "7.2f")),
+)
+"""(title, width (negative: left-aligned), (result key, format)) of each table column."""
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--views", type=int, default=36)
@@ -123,28 +156,28 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     mesh = shapes.blob() if args.shape == "blob" else shapes.superquadric()
+    # Imported before the clock starts, as a pipeline run has them loaded already.
+    for name in ("open3d", "scipy.ndimage", "scipy.sparse.linalg", "scipy.spatial"):
+        importlib.import_module(name)
     print(
         f"fusion benchmark: {args.views} views {args.width}x{args.height}, shape {args.shape} "
         f"(15 cm, camera at 0.5 m), budget {BUDGET_S:.0f} s"
     )
-    header = (
-        f"{'recording':34} {'mode':9} {'fuse s':>6} {'views':>6} {'pts':>5} {'mean mm':>7} "
-        f"{'p95 mm':>6} {'rot mean':>8} {'rot max':>7} {'fit':>5} {'zmin mm':>7}  steps (s)"
-    )
-    print(header)
-    print("-" * len(header))
+    header = " ".join(f"{title:>{width}}" if width > 0 else f"{title:{-width}}"
+                      for title, width, _ in COLUMNS)  # fmt: skip
+    print(header + "  steps (s)")
+    print("-" * (len(header) + 11))
     slow = False
     for case in CASES:
         r = run_case(case, args, mesh)
         steps = " ".join(f"{k}={v:.1f}" for k, v in r["seconds"].items() if k != "total")
         slow |= r["fuse_s"] > BUDGET_S
-        print(
-            f"{r['case']:34} {r['mode']:9} {r['fuse_s']:6.2f} {r['used']:>6} {r['points']:5d} "
-            f"{r['mean_mm']:7.3f} {r['p95_mm']:6.3f} {r['rot_mean']:8.3f} {r['rot_max']:7.3f} "
-            f"{r['fitness']:5.2f} {r['zmin_mm']:7.2f}  {steps}",
-            flush=True,
-        )
-    print("rotation errors in degrees; distances to the ground-truth mesh; z above the disc")
+        row = " ".join(format(r[key], spec) for _, _, (key, spec) in COLUMNS)
+        print(row + "  " + steps, flush=True)
+    print(
+        "fuse s: wall clock; cpu s: this process's CPU time (all threads); rotation errors in "
+        "degrees; distances to the ground-truth mesh; zmin: lowest point above the disc"
+    )
     print("over budget" if slow else f"all within {BUDGET_S:.0f} s")
     return 1 if slow else 0
 

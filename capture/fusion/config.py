@@ -59,6 +59,8 @@ class FusionConfig:
     """Use ``frame.turntable_deg`` when every frame has one (and no poses are used)."""
     turntable_direction: str = "auto"
     """Sense of positive turntable angles seen from above: "ccw", "cw" or "auto" (from ICP)."""
+    axis_pair_deg: float = 30.0
+    """Turntable mode: the axis is also located from ICP of views about this far apart."""
     icp_distance: float = 0.006
     """Final correspondence distance of point-to-plane ICP (m); a coarse pass uses 2.5x this."""
     icp_iterations: int = 30
@@ -99,10 +101,10 @@ class FusionConfig:
 def _check_config(config: FusionConfig) -> None:
     """Raise :class:`FusionError` naming the first field that cannot work."""
     positive = (
-        "view_voxel", "register_voxel", "plane_voxel", "plane_distance", "max_height", "max_radius",
-        "component_cell", "icp_distance", "max_step_deg", "scan_step_deg", "merge_voxel",
-        "outlier_std", "edge_jump", "pose_prior_deg", "pose_prior_m", "level_window",
-        "level_max_deg",
+        "view_voxel", "register_voxel", "plane_voxel", "plane_distance", "max_height",
+        "max_radius", "component_cell", "icp_distance", "max_step_deg", "axis_pair_deg",
+        "scan_step_deg", "merge_voxel", "outlier_std", "edge_jump", "pose_prior_deg",
+        "pose_prior_m", "level_window", "level_max_deg",
     )  # fmt: skip
     for name in positive:
         value = getattr(config, name)

@@ -113,7 +113,7 @@ def adapted(config: FusionConfig, noise: float) -> FusionConfig:
         config,
         view_voxel=view,
         register_voxel=max(config.register_voxel, view),
-        merge_voxel=max(config.merge_voxel, noise),
+        merge_voxel=max(config.merge_voxel, 2.0 * noise),
         icp_distance=max(config.icp_distance, 3.0 * noise),
     )
 

@@ -144,6 +144,16 @@ def turntable_registration(
     pairs = [
         (k - 1, k) for k in range(1, len(views)) if abs(_wrap(angles[k] - angles[k - 1])) > 0.5
     ]
+    # Small turns leave the axis poorly determined by their motion (x -> R x + (I - R) c, with
+    # I - R small): pairs about ``axis_pair_deg`` apart pin it down better.
+    steps = [abs(_wrap(angles[k] - angles[k - 1])) for k in range(1, len(views))]
+    gap = round(config.axis_pair_deg / max(float(np.median(steps)), 1e-6)) if steps else 1
+    if gap > 1:
+        pairs += [
+            (k - gap, k)
+            for k in range(gap, len(views))
+            if 0.5 < abs(_wrap(angles[k] - angles[k - gap])) <= 2 * config.axis_pair_deg
+        ]
 
     def pair_icp(sign: int, target: int, source: int) -> PairResult:
         init = rotation_about_axis(centre, n, sign * _wrap(angles[target] - angles[source]))
