@@ -144,7 +144,7 @@ def truth_in_output_frame(path: str, cloud, truth) -> tuple[np.ndarray, np.ndarr
 
     v, f = read_mesh(path)
     if truth is not None:
-        out_from_obj = cloud.transform @ np.linalg.inv(truth.camera_to_object[0])
+        out_from_obj = cloud.transform @ np.linalg.inv(truth.camera_to_object[cloud.reference])
         v = v @ out_from_obj[:3, :3].T + out_from_obj[:3, 3]
     return v, f
 
@@ -205,4 +205,28 @@ def run_replay(args: argparse.Namespace, frames=None) -> int:
 
 
 def run_live(args: argparse.Namespace) -> int:
-    raise CaptureError("--live is not implemented yet (live capture pending)")
+    """Scan with a camera on a turntable rig, then fuse and mesh what was captured.
+
+    When the rig or camera fails mid-scan the views taken so far are kept (and recorded with
+    ``--record``); they are meshed when there are enough of them.
+    """
+    import sys
+
+    from capture.live import run_live_scan
+    from capture.rig.base import open_rig
+    from capture.sources import SourceOptions, open_source
+
+    bars = Bars(enabled=not args.quiet)
+    with open_source(args.camera, SourceOptions(max_frames=args.max_frames)) as camera:
+        rig = open_rig(args.rig, sys.stderr, sys.stdin)
+        try:
+            scan = run_live_scan(camera, rig, args.views, record=args.record, progress=bars,
+                                 settle_s=args.settle)
+        finally:
+            rig.close()
+            bars.close()
+    if scan.error is not None:
+        log.warning("scan stopped early after %d views: %s", len(scan.frames), scan.error)
+    if len(scan.frames) < 3:
+        raise scan.error or CaptureError(f"only {len(scan.frames)} views captured; need 3")
+    return run_replay(args, frames=scan.frames)

@@ -75,7 +75,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     live = p.add_argument_group("live scanning")
     live.add_argument(
-        "--camera", default="oak://", metavar="URI", help="camera to use (oak:// or oak://DEVICE_ID)"
+        "--camera",
+        default="oak://",
+        metavar="URI",
+        help="oak:// or oak://DEVICE_ID, or a depthai .mcap recording to replay as the camera",
     )
     live.add_argument(
         "--rig",
@@ -84,6 +87,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="turntable: manual | timed:DEG_PER_S | serial:PORT[,baud=...,steps_per_deg=...]",
     )
     live.add_argument("--views", type=int, default=36, metavar="N", help="views per revolution")
+    live.add_argument(
+        "--settle", type=float, default=1.0, metavar="S",
+        help="seconds to wait after each turn before grabbing a frame",
+    )
     live.add_argument(
         "--record", metavar="PATH", help="also save the captured frames (.bag or .db3)"
     )
