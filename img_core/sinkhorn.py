@@ -547,6 +547,17 @@ def _edge_argmax(
     return target, best
 
 
+def _best_free(
+    x: torch.Tensor, y: torch.Tensor, f: torch.Tensor, g: torch.Tensor, rows: torch.Tensor,
+    taken: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Best untaken target of each source in ``rows`` over all targets (dense rows)."""
+    g_safe = torch.nan_to_num(g, nan=0.0, posinf=0.0, neginf=0.0)
+    row = 2.0 * x[rows] @ y.T + (g_safe - y.square().sum(1))
+    best, idx = row.masked_fill(taken[None], -math.inf).max(1)
+    return idx, best + torch.nan_to_num(f[rows], nan=0.0) - x[rows].square().sum(1)
+
+
 def _assign_sparse(
     edges: _Edges, x: torch.Tensor, y: torch.Tensor, f: torch.Tensor, g: torch.Tensor,
     one_to_one: bool,
@@ -555,9 +566,12 @@ def _assign_sparse(
     n, m = x.shape[0], y.shape[0]
     score = f[edges.row] + g[edges.col] - edges.cost  # log plan entry (times eps)
     choice, value = _edge_argmax(edges, score, torch.arange(n, device=x.device), None)
+    taken = torch.zeros(m, dtype=torch.bool, device=x.device)
+    empty = torch.nonzero(choice < 0).flatten()
+    if empty.numel() > 0:  # no finite plan entry on the support (e.g. underflow): look densely
+        choice[empty], value[empty] = _best_free(x, y, f, g, empty, taken)
     if not one_to_one or n > m:
         return choice
-    taken = torch.zeros(m, dtype=torch.bool, device=x.device)
     pending = torch.arange(n, device=x.device)
     rounds = 0
     while pending.numel() > 0:
@@ -572,10 +586,7 @@ def _assign_sparse(
         # Sources whose candidates are all taken look at every free target.
         stuck = pending[c < 0]
         if stuck.numel() > 0:
-            row = 2.0 * x[stuck] @ y.T + (g - y.square().sum(1))
-            best, idx = row.masked_fill(taken[None], -math.inf).max(1)
-            choice[stuck] = idx
-            value[stuck] = best + f[stuck] - x[stuck].square().sum(1)
+            choice[stuck], value[stuck] = _best_free(x, y, f, g, stuck, taken)
     log.debug("one-to-one fix-up took %d rounds", rounds)
     return choice
 
