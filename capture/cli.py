@@ -60,6 +60,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="multiply every stage's training steps by F (e.g. 0.1 for a quick preview)",
     )
     mesh.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        metavar="N",
+        help="CPU threads for torch (default 1: fastest on small shared CPUs; 0 = torch's choice)",
+    )
+    mesh.add_argument(
         "--device", choices=("auto", "cpu", "cuda"), default="auto", help="torch device"
     )
 
@@ -103,6 +110,13 @@ def build_parser() -> argparse.ArgumentParser:
 def _run(args: argparse.Namespace) -> int:
     # Imported here so that `--help` stays fast and never imports torch or open3d.
     from capture import app
+
+    if args.threads < 0:
+        raise CaptureError(f"--threads must be >= 0, got {args.threads}")
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
 
     if args.points:
         return app.run_points(args)
