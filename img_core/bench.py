@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from img_core import bench_data as bd
+from img_core import metrics
 from img_core.api import generate, resolve_device
 from img_core.config import STAGES, ImgConfig
 from img_core.errors import ImgError
@@ -47,6 +48,10 @@ class StageMetrics:
     self_intersections: int
 
 
+Runs = list[dict[str, StageMetrics]]
+"""Per seed, the metrics of each stage by name."""
+
+
 @dataclass
 class Runner:
     """Runs iMG on a case for every seed, once: results are cached by (shape, condition, V)."""
@@ -55,21 +60,19 @@ class Runner:
     seeds: int
     device: str
     self_intersections: bool = True
-    _refs: dict[int, ReferenceMesh] = field(default_factory=dict)
-    cache: dict[tuple[str, str, int], list[dict[str, StageMetrics]]] = field(default_factory=dict)
+    cache: dict[tuple[str, str, int], Runs] = field(default_factory=dict, init=False)
+    _refs: dict[int, ReferenceMesh] = field(default_factory=dict, init=False, repr=False)
 
     def reference(self, n: int) -> ReferenceMesh:
         if n not in self._refs:
             self._refs[n] = icosphere_reference(n, self.config.tau_a)
         return self._refs[n]
 
-    def run(
-        self, shape: bd.Shape, condition: str, points: np.ndarray, n: int
-    ) -> list[dict[str, StageMetrics]]:
+    def run(self, shape: bd.Shape, condition: str, points: np.ndarray, n: int) -> Runs:
+        """Metrics of every seed on ``points`` (N, 3) mm vs the shape's truth, V = ``n``."""
         key = (shape.name, condition, n)
         if key in self.cache:
             return self.cache[key]
-        from img_core import metrics  # by another module; imported late so --help always works
 
         ref = self.reference(n)
         runs = []
@@ -104,10 +107,7 @@ class Runner:
 
 def _progress(task: str, done: int, total: int) -> None:
     if done == total or done % max(1, total // 4) == 0:
-        log.debug("    %s %d/%d", task, done, total)
-
-
-Runs = list[dict[str, StageMetrics]]
+        log.info("    %s %d/%d", task, done, total)
 
 
 def _stat(runs: Runs, stage: str, attr: str = "pm", digits: int = 2) -> str:
@@ -197,7 +197,7 @@ def experiment3(r: Runner, data_dir: Path | None, sizes: Sequence[int]) -> list[
     scan = bd.load_scan_box(data_dir)
     if scan is None:
         return [bd.Section(title, notes=(f"skipped: {bd.SCAN_BOX} not found under {data_dir}",))]
-    dist = bd.surface_distance(scan.points, scan.truth_vertices, scan.truth_faces)
+    dist = metrics.point_to_mesh(scan.points, scan.truth_vertices, scan.truth_faces)
     paper = (
         bd.paper_cell(bd.PAPER_TABLE3_BOX["img"]),
         bd.paper_cell(bd.PAPER_TABLE3_BOX["scanned_mesh"]),
@@ -232,7 +232,7 @@ def experiment4(
     return [bd.Section(title, heads, tuple(rows), NOTES4)]
 
 
-def timing(r: Runner, sizes: Sequence[int]) -> bd.Section:
+def timing(r: Runner, sizes: Sequence[int], epoch_scale: float) -> bd.Section:
     rows, totals = [], {}
     for n in sizes:
         runs = [
@@ -257,6 +257,8 @@ def timing(r: Runner, sizes: Sequence[int]) -> bd.Section:
         "Issue targets at 2,562 vertices, 2,500 points, 2-core CPU: global + coarse < 90 s, "
         "all three < 180 s."
     ]
+    if epoch_scale != 1.0:
+        notes.append(f"Epochs scaled by {epoch_scale:g}: not comparable with the targets.")
     if len(totals) >= 2:
         lo, hi = min(totals), max(totals)
         growth = ", ".join(
@@ -275,9 +277,12 @@ def timing(r: Runner, sizes: Sequence[int]) -> bd.Section:
 
 
 def sinkhorn_section() -> bd.Section:
-    from img_core import bench_sinkhorn  # by another module
-
-    return bd.Section("Sinkhorn matching: speed and quality", text=bench_sinkhorn.run())
+    title = "Sinkhorn matching: speed and quality"
+    try:
+        from img_core import bench_sinkhorn
+    except ImportError as exc:
+        return bd.Section(title, notes=(f"skipped: {exc}",))
+    return bd.Section(title, text=bench_sinkhorn.run())
 
 
 def _ints(text: str) -> list[int]:
@@ -316,14 +321,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--markdown", action="store_true", help="GitHub tables on stdout")
     p.add_argument("--out", type=Path, default=None, help="also write the markdown report here")
     p.add_argument("--json", type=Path, default=None, help="write every run's metrics here")
-    p.add_argument("-v", "--verbose", action="store_true", help="log training progress too")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging of img_core")
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    logging.getLogger("img_core").setLevel(logging.DEBUG if args.verbose else logging.INFO)
     logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.INFO,
+        level=logging.INFO,
         stream=sys.stderr,
         format="%(asctime)s %(message)s",
         datefmt="%H:%M:%S",
@@ -370,11 +376,11 @@ def _main(args: argparse.Namespace) -> int:
     if 2 in exps:
         sections += experiment2(runner, shapes, sizes, args.data_seed)
     if 3 in exps:
-        sections += experiment3(runner, data_dir if have_data else None, sizes)
+        sections += experiment3(runner, data_dir, sizes)
     if 4 in exps:
-        sections += experiment4(runner, shapes, data_dir if have_data else None, args.data_seed)
+        sections += experiment4(runner, shapes, data_dir, args.data_seed)
     if any(cond == CLEAN for _, cond, _ in runner.cache):
-        sections.append(timing(runner, sizes))
+        sections.append(timing(runner, sizes, scale))
     if args.sinkhorn or args.all:
         sections.append(sinkhorn_section())
 
@@ -383,7 +389,8 @@ def _main(args: argparse.Namespace) -> int:
         {
             "seeds": str(seeds),
             "epoch scale": f"{scale:g}",
-            "input points": str(args.points),
+            "input points": f"{args.points} per shape (farthest-point subset of the truth's "
+            "vertices); box and scan: the authors' clouds",
             "data": str(data_dir) if have_data else "procedural shapes (data not found)",
         }
     )

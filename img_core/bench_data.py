@@ -225,19 +225,6 @@ def load_authors_noisy_box(data_dir: Path | None) -> np.ndarray | None:
     return read_points(data_dir / AUTHORS_NOISY_BOX)
 
 
-def surface_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(N,) exact distance of each of ``points`` (N, 3) to the triangle mesh (vertices, faces)."""
-    import open3d as o3d
-
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(
-        o3d.core.Tensor(np.asarray(vertices, dtype=np.float32)),
-        o3d.core.Tensor(np.asarray(faces, dtype=np.uint32)),
-    )
-    query = o3d.core.Tensor(np.asarray(points, dtype=np.float32))
-    return scene.compute_distance(query).numpy().astype(np.float64)
-
-
 def scale_epochs(config: ImgConfig, factor: float) -> ImgConfig:
     """``config`` with every ``*epochs*`` field of every stage multiplied by ``factor`` (>= 1)."""
     if factor == 1.0:

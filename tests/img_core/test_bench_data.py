@@ -10,6 +10,7 @@ import pytest
 from img_core import bench_data as bd
 from img_core.config import ImgConfig
 from img_core.errors import InputError
+from img_core.metrics import point_to_mesh
 
 DATA = bd.default_data_dir()
 needs_data = pytest.mark.skipif(not bd.has_paper_data(DATA), reason=f"no benchmark data in {DATA}")
@@ -79,7 +80,7 @@ def test_procedural_shapes_and_unknown_names():
     s = bd.load_shape("roundbox", None, n_points=500)
     assert s.points.shape == (500, 3)
     assert np.ptp(s.truth_vertices, axis=0) == pytest.approx([100.0, 80.0, 60.0], abs=0.5)
-    dist = bd.surface_distance(s.points, s.truth_vertices, s.truth_faces)
+    dist = point_to_mesh(s.points, s.truth_vertices, s.truth_faces)
     assert dist.max() < 1e-4  # input points are truth vertices
     with pytest.raises(InputError, match="unknown benchmark shape"):
         bd.load_shape("teapot", None)
@@ -99,7 +100,7 @@ def test_paper_shapes_have_the_paper_sizes_and_point_counts():
     assert box.points.shape == (2402, 3)
     assert box.truth_vertices.shape[0] == 6146  # welded box100_fine.stl
     assert np.ptp(box.truth_vertices, axis=0) == pytest.approx([100.0] * 3)
-    assert bd.surface_distance(box.points, box.truth_vertices, box.truth_faces).mean() < 0.5
+    assert point_to_mesh(box.points, box.truth_vertices, box.truth_faces).mean() < 0.5
     scan = bd.load_scan_box(DATA)
     assert scan is not None and scan.points.shape == (2621, 3)
 
