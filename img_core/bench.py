@@ -27,7 +27,7 @@ import numpy as np
 from img_core import bench_data as bd
 from img_core import metrics
 from img_core.api import generate, resolve_device
-from img_core.config import STAGES, ImgConfig
+from img_core.config import STAGES, ImgConfig, scaled_epochs
 from img_core.errors import ImgError
 from img_core.reference import ReferenceMesh, icosphere_reference
 
@@ -367,7 +367,7 @@ def _main(args: argparse.Namespace) -> int:
             s.source,
         )
     device = str(resolve_device(args.device))
-    config = bd.scale_epochs(ImgConfig(), scale)
+    config = scaled_epochs(ImgConfig(), scale)
     runner = Runner(config, seeds, device, not args.no_self_intersections)
 
     sections: list[bd.Section] = []

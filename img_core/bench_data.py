@@ -28,12 +28,11 @@ import os
 import platform
 import zlib
 from collections.abc import Sequence
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from img_core.config import ImgConfig
 from img_core.errors import InputError
 from img_core.io import read_mesh, read_points
 from img_core.reference import geodesic_icosphere
@@ -223,24 +222,6 @@ def load_authors_noisy_box(data_dir: Path | None) -> np.ndarray | None:
     if data_dir is None or not (data_dir / AUTHORS_NOISY_BOX).is_file():
         return None
     return read_points(data_dir / AUTHORS_NOISY_BOX)
-
-
-def scale_epochs(config: ImgConfig, factor: float) -> ImgConfig:
-    """``config`` with every ``*epochs*`` field of every stage multiplied by ``factor`` (>= 1)."""
-    if factor == 1.0:
-        return config
-    changes = {}
-    for part in fields(config):
-        sub = getattr(config, part.name)
-        if not hasattr(sub, "__dataclass_fields__"):
-            continue
-        new = {
-            f.name: max(1, round(getattr(sub, f.name) * factor))
-            for f in fields(sub)
-            if "epochs" in f.name and isinstance(getattr(sub, f.name), int)
-        }
-        changes[part.name] = replace(sub, **new)
-    return replace(config, **changes)
 
 
 def mean_std(values: Sequence[float], digits: int = 2) -> str:

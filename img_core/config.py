@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 
 from img_core.coarse_map import CoarseConfig
 from img_core.errors import InputError
@@ -32,21 +32,22 @@ class ImgConfig:
 
 
 def scaled_epochs(config: ImgConfig, factor: float) -> ImgConfig:
-    """``config`` with every stage's training steps multiplied by ``factor`` (at least 1 step)."""
+    """``config`` with every ``*epochs*`` field of every stage multiplied by ``factor`` (>= 1)."""
     if factor <= 0:
         raise InputError(f"epochs scale must be > 0, got {factor}")
     if factor == 1:
         return config
-
-    def scale(obj, *names: str):
-        return replace(obj, **{n: max(1, round(getattr(obj, n) * factor)) for n in names})
-
-    return replace(
-        config,
-        global_map=scale(config.global_map, "epochs", "check_epochs"),
-        coarse=scale(config.coarse, "epochs", "refine_epochs"),
-        fine=scale(config.fine, "epochs", "epochs_second"),
-    )
+    changes = {}
+    for part in fields(config):
+        sub = getattr(config, part.name)
+        if not hasattr(sub, "__dataclass_fields__"):
+            continue
+        changes[part.name] = replace(sub, **{
+            f.name: max(1, round(getattr(sub, f.name) * factor))
+            for f in fields(sub)
+            if "epochs" in f.name and isinstance(getattr(sub, f.name), int)
+        })
+    return replace(config, **changes)
 
 
 __all__ = [

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from img_core import bench_data as bd
-from img_core.config import ImgConfig
+from img_core.config import ImgConfig, scaled_epochs
 from img_core.errors import InputError
 from img_core.metrics import point_to_mesh
 
@@ -107,12 +107,12 @@ def test_paper_shapes_have_the_paper_sizes_and_point_counts():
 
 def test_scale_epochs_touches_only_epoch_fields():
     cfg = ImgConfig()
-    small = bd.scale_epochs(cfg, 0.1)
+    small = scaled_epochs(cfg, 0.1)
     assert small.global_map.epochs == round(cfg.global_map.epochs * 0.1)
     assert small.fine.epochs_second == max(1, round(cfg.fine.epochs_second * 0.1))
     assert small.coarse.lr == cfg.coarse.lr and small.sinkhorn == cfg.sinkhorn
-    assert bd.scale_epochs(cfg, 0.0001).coarse.epochs == 1
-    assert bd.scale_epochs(cfg, 1.0) is cfg
+    assert scaled_epochs(cfg, 0.0001).coarse.epochs == 1
+    assert scaled_epochs(cfg, 1.0) is cfg
 
 
 def test_tables_and_statistics_format():
