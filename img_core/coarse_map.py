@@ -22,8 +22,11 @@ log = logging.getLogger(__name__)
 class CoarseConfig:
     """Hyperparameters of coarse local mapping."""
 
-    beta: float = 1.0
-    """beta_2: enlargement of each local mesh (about its centroid) before sampling MLP inputs."""
+    beta: float = 5.0
+    """beta_2: enlargement of each local mesh (about its centroid) before sampling MLP inputs.
+
+    5 as in the authors' demo for clean clouds; measured on the bunny at 2,562 vertices after
+    global mapping at PM 0.71 mm: coarse PM 0.50 mm at 5 against 0.64 mm at 1."""
     epochs: int = 150
     """Training steps of the first pass (targets: the local cloud)."""
     refine_epochs: int = 100

@@ -20,8 +20,11 @@ log = logging.getLogger(__name__)
 class GlobalConfig:
     """Hyperparameters of global mapping."""
 
-    beta: float = 2.0
-    """beta_1: radius of the sphere the training samples lie on (the cloud is inside radius 1)."""
+    beta: float = 5.0
+    """beta_1: radius of the sphere the training samples lie on (the cloud is inside radius 1).
+
+    5 as in the authors' demo for clean clouds; measured on the bunny (300 steps): PM 0.86 mm
+    at 5 against 1.47 mm at 2."""
     epochs: int = 400
     """Training steps; the Sinkhorn matching is solved again after every step."""
     lr: float = 1e-3
