@@ -41,18 +41,31 @@ class FineConfig:
     """Local meshes with fewer vertices than this fraction of the sphere's are dropped."""
     min_points: int = 12
     """Local meshes whose local cloud has fewer points are dropped (over-fitting guard)."""
-    beta_3: float = 2.0
-    """Scale factor of the local mesh (in its unit-radius local frame) before it enters the MLP."""
+    beta_3: float = 5.0
+    """Scale of the local mesh (unit-radius local frame) entering the MLP; the authors' clean box
+    used 5, their noisy box 1; 5 measured best on the rabbit, box and noisy box."""
     alpha: float = 0.5
     """Weight of the reference-mesh (polynomial surface) term of loss L3 in the first pass."""
+    vertex_rows: float = 2.0
+    """The alpha term uses at most this many vertices per local-cloud point (random subset)."""
     epochs: int = 60
     """Training epochs of the first pass (alpha as above)."""
     epochs_second: int = 30
     """Training epochs of the second pass (fused targets, alpha = 0)."""
+    keep_point_weight: float = 1.0
+    """Weight of a point itself in its fused pass-2 target (outputs weigh w^F <= 1; 0: paper)."""
     lr: float = 1e-3
     """Adam learning rate."""
     residual: bool = True
     """MLPs learn the displacement from the local mesh, not the position (faster, no fold-over)."""
+    max_strain: float = 1.0
+    """R3 - R2 may change any edge by at most this fraction of its length (fold-over guard)."""
+    untangle: bool = True
+    """Halve the displacement around every self-intersection R2 lacks, until none is left."""
+    residual_gain: float = 1.0
+    """Residual mode: the displacement is this times the network output (smaller: gentler
+    first Adam steps, which otherwise throw every vertex about by a sizeable fraction of its
+    local mesh)."""
     top_k: int = 3
     """Each vertex is the weighted mean of the outputs of its top_k highest-weight local meshes."""
     max_rows_per_chunk: int = 40_000
@@ -69,5 +82,9 @@ class FineConfig:
             raise InputError("fine enlarge and ellipse_margin must be >= 1")
         if self.top_k < 1 or self.epochs < 0 or self.epochs_second < 0:
             raise InputError("fine top_k must be >= 1 and epochs >= 0")
-        if self.beta_3 <= 0 or self.lr <= 0 or self.alpha < 0:
-            raise InputError("fine beta_3 and lr must be positive, alpha >= 0")
+        if not self.max_strain > 0:
+            raise InputError(f"fine max_strain must be positive (inf: off), got {self.max_strain}")
+        if not self.residual_gain > 0:
+            raise InputError(f"fine residual_gain must be positive, got {self.residual_gain}")
+        if self.beta_3 <= 0 or self.lr <= 0 or self.alpha < 0 or self.vertex_rows <= 0:
+            raise InputError("fine beta_3, lr and vertex_rows must be positive, alpha >= 0")

@@ -1,0 +1,319 @@
+"""Step 3 of iMG, fine local mapping: R2 -> R3 by hundreds of local MLPs, batched in chunks.
+
+Per local mesh F_j (see ``local_meshes``) with local cloud Phi_j, in a local frame (centred on
+Phi_j, scaled to unit radius):
+
+* S_j: Lloyd samples on F_j, as many as Phi_j has points, Sinkhorn-matched to Phi_j;
+* V_j: F_j's vertices (a random subset of at most ``vertex_rows`` x |Phi_j| of them on fine
+  reference meshes), Sinkhorn-matched to as many samples S^p_j of Phi_j's polynomial surface;
+* pass 1 trains f_j(beta_3 s) ~ p and f_j(beta_3 v) ~ s^p (loss L3, weight alpha on the second);
+* pass 2 retrains on fused targets (each point: weighted mean of the pass-1 outputs of every
+  local mesh holding it, plus the point itself) with alpha = 0;
+* R3: every vertex is the weighted mean of f_j(beta_3 v) over its top-k local meshes.
+
+Correspondences stay fixed. With ``residual`` (default) an MLP predicts the displacement from its
+input, so an untrained or under-trained network leaves R2 in place instead of folding it.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from img_core.errors import InputError
+from img_core.fine.blocks import default_tau_e, divide_into_blocks
+from img_core.fine.config import FineConfig
+from img_core.fine.fusion import fuse_top_k
+from img_core.fine.local_meshes import LocalMeshes, build_local_meshes, local_faces
+from img_core.fine.safeguard import limit_strain, untangle
+from img_core.fine.surface import fit_surface, sample_surface
+from img_core.mlp import BatchedMLP, FixedTargets, pad_sets, train_fixed
+from img_core.reference import ReferenceMesh
+from img_core.sampling import lloyd_samples
+from img_core.sinkhorn import SinkhornConfig, match_batched
+
+log = logging.getLogger(__name__)
+
+Progress = Callable[[str, int, int], None]
+
+_SINKHORN_ENTRIES = 4_000_000
+"""Padded cost-matrix entries (problems x N x M) solved in one batched Sinkhorn call."""
+
+
+@dataclass(frozen=True)
+class FineResult:
+    """R3 and what fine local mapping did to get there (normalised frame)."""
+
+    vertices: np.ndarray
+    """(V, 3) float64 R3."""
+    tau_e: float
+    """Block fitting threshold used."""
+    n_blocks: int
+    """Blocks after splitting and merging."""
+    n_local: int
+    """Local meshes trained (the paper's N_F)."""
+    local_sizes: np.ndarray
+    """(N_F, 2) int64 vertices and points of each local mesh."""
+    loss_first: float
+    """Mean per-mesh loss at the end of pass 1."""
+    loss_second: float
+    """Mean per-mesh loss at the end of pass 2."""
+    seconds: dict[str, float]
+    """Wall time of "divide", "prepare", "train" and "fuse" (fusion and guards)."""
+    unguarded: np.ndarray
+    """(V, 3) float64 the fused R3 before the strain limit and untangling (diagnostics)."""
+    untangled: int
+    """Vertices whose displacement the untangling reduced."""
+
+    @property
+    def loss(self) -> float:
+        """Final training loss (pass 2, mean over local meshes, local units)."""
+        return self.loss_second
+
+
+@dataclass(frozen=True)
+class _Local:
+    """One local mesh's training data in its local frame (unit radius)."""
+
+    centre: np.ndarray  # (3,)
+    scale: float  # local = (world - centre) * scale
+    vertices: np.ndarray  # (n, 3) F_j's vertices (local)
+    train_vertices: np.ndarray  # (n', 3) the vertices used by the alpha term, n' <= n
+    samples: np.ndarray  # (m, 3) S_j (local)
+    sample_point: np.ndarray  # (m,) int64 index into Phi_j of each sample's match
+    surface: np.ndarray  # (n', 3) matched polynomial-surface target of each train vertex
+
+
+def _check(points: np.ndarray, reference: ReferenceMesh, r2: np.ndarray) -> None:
+    if points.ndim != 2 or points.shape[1] != 3 or not np.isfinite(points).all():
+        raise InputError(f"fine mapping points must be a finite (N, 3) array, got {points.shape}")
+    if r2.shape != reference.vertices.shape or not np.isfinite(r2).all():
+        raise InputError(
+            f"R2 must be finite with the reference's shape {reference.vertices.shape}, "
+            f"got {r2.shape}"
+        )
+
+
+def _prepare(points: np.ndarray, lm: LocalMeshes, r2: np.ndarray, faces: np.ndarray,
+             cfg: FineConfig, sinkhorn: SinkhornConfig | None,
+             rng: np.random.Generator) -> list[_Local]:
+    """Local frames, Lloyd samples, surface samples and their fixed Sinkhorn matches."""
+    frames, samples, clouds, verts, train, surfs = [], [], [], [], [], []
+    for j in range(lm.count):
+        p = points[lm.points(j)]
+        v = r2[lm.vertices(j)]
+        centre = p.mean(axis=0)
+        scale = 1.0 / max(float(np.linalg.norm(p - centre, axis=1).max()), 1e-12)
+        pl, vl = (p - centre) * scale, (v - centre) * scale
+        lf = local_faces(faces, lm.vertices(j))
+        if len(lf):
+            s = lloyd_samples(vl, lf, len(pl), rng)
+        else:  # a scattered leftover set: jittered copies of its vertices
+            s = vl[rng.integers(0, len(vl), len(pl))] + rng.normal(0, 1e-3, (len(pl), 3))
+        fit = fit_surface(pl, cfg.order, cfg.frame)
+        frames.append((centre, scale))
+        samples.append(s)
+        clouds.append(pl)
+        verts.append(vl)
+        n_train = min(len(vl), int(np.ceil(cfg.vertex_rows * len(pl))))
+        sel = np.sort(rng.choice(len(vl), n_train, replace=False))
+        train.append(vl[sel])
+        surfs.append(sample_surface(fit, pl, n_train, rng))
+    idx = _match_grouped(samples + train, clouds + surfs, sinkhorn)
+    n = lm.count
+    out = []
+    for j in range(n):
+        out.append(_Local(frames[j][0], frames[j][1], verts[j], train[j], samples[j], idx[j],
+                          surfs[j][idx[n + j]]))
+    return out
+
+
+def _match_grouped(xs: list[np.ndarray], ys: list[np.ndarray],
+                   config: SinkhornConfig | None) -> list[np.ndarray]:
+    """Sinkhorn matches of each ``xs[i]`` into ``ys[i]``, batched by similar size.
+
+    The default config takes the plan's row argmax (as the authors' code does) without the
+    one-to-one fix-up, which is slow on many small padded problems.
+    """
+    cfg = config or SinkhornConfig(one_to_one=False)
+    sizes = np.array([max(len(x), len(y)) for x, y in zip(xs, ys)])
+    out: list[np.ndarray] = [np.zeros(0, np.int64)] * len(xs)
+    for g in _chunks(sizes**2, _SINKHORN_ENTRIES, max_ratio=2.0):
+        got = match_batched([torch.as_tensor(xs[i], dtype=torch.float32) for i in g],
+                            [torch.as_tensor(ys[i], dtype=torch.float32) for i in g], cfg)
+        for i, idx in zip(g, got):
+            out[i] = idx.numpy().astype(np.int64)
+    return out
+
+
+def _chunks(sizes: np.ndarray, max_rows: int, max_ratio: float = 1.25) -> list[np.ndarray]:
+    """Indices grouped by similar size: B * (largest size) <= ``max_rows`` and the largest size
+    at most ``max_ratio`` times the smallest, so padding wastes little."""
+    order = np.argsort(sizes, kind="stable")
+    groups, cur = [], []
+    for j in order:
+        size = max(int(sizes[j]), 1)
+        if cur and ((len(cur) + 1) * size > max_rows
+                    or size > max_ratio * max(int(sizes[cur[0]]), 1)):
+            groups.append(np.array(cur))
+            cur = []
+        cur.append(int(j))
+    if cur:
+        groups.append(np.array(cur))
+    return groups
+
+
+def _batch(locs: list[_Local], targets: list[np.ndarray], alpha: float, beta: float,
+           gain: float | None, device: torch.device) -> FixedTargets:
+    """Padded (input, target, weight) rows: samples -> targets, then (alpha > 0) vertices ->
+    surface samples; weights 1/m and alpha/n give the two means of loss L3."""
+    ins, outs, ws = [], [], []
+    for loc, t in zip(locs, targets):
+        m, n = len(loc.samples), len(loc.train_vertices) if alpha > 0 else 0
+        x = np.concatenate([loc.samples, loc.train_vertices[:n]])
+        y = np.concatenate([t, loc.surface[:n]])
+        if gain is not None:  # residual mode: the network predicts (y - x) / gain
+            y = (y - x) / gain
+        w = np.concatenate([np.full(m, 1.0 / m), np.full(n, alpha / max(n, 1))])
+        ins.append(torch.as_tensor(beta * x, dtype=torch.float32))
+        outs.append(torch.as_tensor(y, dtype=torch.float32))
+        ws.append(torch.as_tensor(w, dtype=torch.float32)[:, None])
+    x, _ = pad_sets(ins)
+    y, _ = pad_sets(outs)
+    w, _ = pad_sets(ws)
+    return FixedTargets(x.to(device), y.to(device), w[..., 0].to(device))
+
+
+def _outputs(model: BatchedMLP, locs: list[_Local], beta: float, gain: float | None,
+             device: torch.device) -> list[tuple[np.ndarray, np.ndarray]]:
+    """World-frame outputs at each local mesh's samples and vertices."""
+    xs = [torch.as_tensor(beta * np.concatenate([c.samples, c.vertices]), dtype=torch.float32)
+          for c in locs]
+    x, _ = pad_sets(xs)
+    with torch.no_grad():
+        y = model(x.to(device)).double().cpu().numpy()
+    res = []
+    for b, c in enumerate(locs):
+        m, n = len(c.samples), len(c.vertices)
+        out = y[b, : m + n]
+        if gain is not None:
+            out = gain * out + np.concatenate([c.samples, c.vertices])
+        world = out / c.scale + c.centre
+        res.append((world[:m], world[m:]))
+    return res
+
+
+def fine_mapping(
+    points: np.ndarray,
+    reference: ReferenceMesh,
+    r2_vertices: np.ndarray,
+    config: FineConfig | None = None,
+    sinkhorn: SinkhornConfig | None = None,
+    generator: torch.Generator | None = None,
+    device: torch.device | str = "cpu",
+    progress: Progress | None = None,
+) -> FineResult:
+    """Deform R2 ``r2_vertices: (V, 3)`` onto ``points: (N, 3)`` (normalised frame) -> R3."""
+    cfg = config or FineConfig()
+    p = np.asarray(points, np.float64)
+    r2 = np.asarray(r2_vertices, np.float64)
+    _check(p, reference, r2)
+    gen = generator if generator is not None else torch.Generator().manual_seed(0)
+    rng = np.random.default_rng(int(torch.randint(0, 2**62, (1,), generator=gen)))
+    dev = torch.device(device)
+    t0 = time.perf_counter()
+    tau = default_tau_e(p, cfg)
+    blocks = divide_into_blocks(p, tau, cfg)
+    lm = build_local_meshes(p, blocks, reference.directions, reference.faces, r2, cfg)
+    t1 = time.perf_counter()
+    locs = _prepare(p, lm, r2, reference.faces, cfg, sinkhorn, rng)
+    t2 = time.perf_counter()
+    log.info("fine: tau_e=%.4g, %d blocks, %d local meshes", tau, blocks.count, lm.count)
+
+    rows = np.array([len(c.samples) + len(c.train_vertices) for c in locs])
+    groups = _chunks(rows, cfg.max_rows_per_chunk)
+    total = len(groups) * (cfg.epochs + cfg.epochs_second)
+    done = [0]
+
+    def tick(_task: str, _i: int, _n: int) -> None:
+        done[0] += 1
+        if progress is not None:
+            progress("fine", done[0], total)
+
+    gain = cfg.residual_gain if cfg.residual else None
+    unit = gain or 1.0  # losses are reported in local units
+    models, loss1 = [], np.zeros(lm.count)
+    first: list[tuple[np.ndarray, np.ndarray]] = [None] * lm.count  # type: ignore[list-item]
+    for g in groups:
+        sub = [locs[j] for j in g]
+        targets = [_cloud_targets(p, lm, j, locs[j]) for j in g]
+        model = BatchedMLP(len(g), generator=gen, device=dev)
+        if cfg.residual:  # start every displacement at exactly zero: R3 = R2 before training
+            with torch.no_grad():
+                model.weights[-1].zero_()
+                model.biases[-1].zero_()
+        data = _batch(sub, targets, cfg.alpha, cfg.beta_3, gain, dev)
+        loss1[g] = unit * train_fixed(model, data, cfg.epochs, cfg.lr, tick, "fine").cpu().numpy()
+        for j, out in zip(g, _outputs(model, sub, cfg.beta_3, gain, dev)):
+            first[j] = out
+        models.append(model)
+
+    fused = _fused_point_targets(p, lm, locs, first, cfg.keep_point_weight)
+    loss2 = np.zeros(lm.count)
+    final: list[np.ndarray] = [None] * lm.count  # type: ignore[list-item]
+    for g, model in zip(groups, models):
+        sub = [locs[j] for j in g]
+        targets = [(fused[lm.points(j)][locs[j].sample_point] - locs[j].centre) * locs[j].scale
+                   for j in g]
+        data = _batch(sub, targets, 0.0, cfg.beta_3, gain, dev)
+        loss2[g] = unit * train_fixed(model, data, cfg.epochs_second, cfg.lr, tick,
+                                      "fine").cpu().numpy()
+        for j, out in zip(g, _outputs(model, sub, cfg.beta_3, gain, dev)):
+            final[j] = out[1]
+    t3 = time.perf_counter()
+
+    fused_r3 = fuse_top_k(lm.vertex_idx, lm.vertex_weight, np.concatenate(final), len(r2),
+                          cfg.top_k, fallback=r2)
+    r3 = limit_strain(r2, fused_r3, reference.faces, cfg.max_strain)
+    reverted = 0
+    if cfg.untangle:
+        r3, reverted = untangle(r2, r3, reference.faces)
+    t4 = time.perf_counter()
+    sizes = np.column_stack([np.diff(lm.vertex_ptr), np.diff(lm.point_ptr)])
+    return FineResult(r3, tau, blocks.count, lm.count, sizes, float(loss1.mean()),
+                      float(loss2.mean()),
+                      {"divide": t1 - t0, "prepare": t2 - t1, "train": t3 - t2, "fuse": t4 - t3},
+                      fused_r3, reverted)
+
+
+def _cloud_targets(points: np.ndarray, lm: LocalMeshes, j: int, loc: _Local) -> np.ndarray:
+    """Pass-1 targets of local mesh ``j``: the matched points of Phi_j, local frame (m_j, 3)."""
+    return (points[lm.points(j)][loc.sample_point] - loc.centre) * loc.scale
+
+
+def _fused_point_targets(points: np.ndarray, lm: LocalMeshes, locs: list[_Local],
+                         first: list[tuple[np.ndarray, np.ndarray]],
+                         keep_point_weight: float) -> np.ndarray:
+    """Per point, the weighted mean of every local mesh's pass-1 output for it (N, 3).
+
+    The point itself joins with weight ``keep_point_weight`` (the authors' code: 1), which keeps
+    the second pass anchored to the data where the local meshes disagree.
+    """
+    tgt, wts, vals = [], [], []
+    for j, loc in enumerate(locs):
+        pj = lm.points(j)[loc.sample_point]
+        tgt.append(pj)
+        wts.append(lm.point_weights(j)[loc.sample_point])
+        vals.append(first[j][0])
+    if keep_point_weight > 0:
+        tgt.append(np.arange(len(points)))
+        wts.append(np.full(len(points), keep_point_weight))
+        vals.append(points)
+    t = np.concatenate(tgt)
+    return fuse_top_k(t, np.concatenate(wts), np.concatenate(vals), len(points),
+                      k=len(t), fallback=points)

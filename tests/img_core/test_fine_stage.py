@@ -1,0 +1,92 @@
+"""Fine local mapping end to end on small inputs: batching, residual start, accuracy, errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from img_core.errors import InputError
+from img_core.fine.config import FineConfig
+from img_core.fine.stage import _chunks, fine_mapping
+from img_core.metrics import pm_distance, self_intersections
+from img_core.reference import geodesic_icosphere, icosphere_reference
+
+AXES = np.array([0.9, 0.6, 0.45])
+
+
+@pytest.fixture(scope="module")
+def case():
+    """1200 points on an ellipsoid; R2 = R0 on the ellipsoid plus a smooth 8 % bump."""
+    rng = np.random.default_rng(0)
+    ref = icosphere_reference(642)
+    d = rng.normal(size=(1200, 3))
+    points = d / np.linalg.norm(d, axis=1, keepdims=True) * AXES
+    u = ref.directions
+    on = u / np.sqrt(((u / AXES) ** 2).sum(axis=1))[:, None]
+    r2 = on * (1 + 0.08 * np.sin(3 * u[:, 0]) * np.cos(2 * u[:, 1]))[:, None]
+    tv, tf = geodesic_icosphere(24)
+    return ref, points, r2, tv * AXES, tf
+
+
+def test_chunks_bound_padded_rows_and_keep_every_item():
+    sizes = np.array([5, 400, 30, 31, 390, 7, 6, 100])
+    groups = _chunks(sizes, max_rows=800)
+    assert sorted(np.concatenate(groups).tolist()) == list(range(len(sizes)))
+    for g in groups:
+        assert len(g) * sizes[g].max() <= 800 or len(g) == 1
+        assert sizes[g].max() <= 1.25 * sizes[g].min()
+
+
+def test_untrained_residual_networks_leave_r2_in_place(case):
+    ref, points, r2, _, _ = case
+    res = fine_mapping(points, ref, r2, FineConfig(epochs=0, epochs_second=0),
+                       generator=torch.Generator().manual_seed(0))
+    assert np.allclose(res.vertices, r2, atol=1e-9)
+    assert res.n_local >= 2 and res.local_sizes.shape == (res.n_local, 2)
+
+
+def test_fine_mapping_brings_r2_closer_to_the_surface(case):
+    ref, points, r2, tv, tf = case
+    cfg = FineConfig(epochs=30, epochs_second=10, max_rows_per_chunk=3000)
+    res = fine_mapping(points, ref, r2, cfg, generator=torch.Generator().manual_seed(1))
+    assert res.vertices.shape == r2.shape and np.isfinite(res.vertices).all()
+    before = pm_distance(r2, ref.faces, tv, tf).value
+    after = pm_distance(res.vertices, ref.faces, tv, tf).value
+    assert after < 0.7 * before
+    assert self_intersections(res.vertices, ref.faces) <= self_intersections(r2, ref.faces)
+    assert set(res.seconds) == {"divide", "prepare", "train", "fuse"}
+
+
+def test_bad_inputs_raise(case):
+    ref, points, r2, _, _ = case
+    with pytest.raises(InputError, match="R2 must be finite"):
+        fine_mapping(points, ref, r2[:-1])
+    with pytest.raises(InputError, match="finite \\(N, 3\\)"):
+        fine_mapping(points[:, :2], ref, r2)
+
+
+@pytest.mark.slow
+def test_generate_with_fine_keeps_isomorphism_and_does_not_lose_accuracy():
+    from dataclasses import replace
+
+    from img_core.api import generate
+    from img_core.config import ImgConfig, scaled_epochs
+    from img_core.metrics import is_isomorphic
+
+    rng = np.random.default_rng(3)
+    d = rng.normal(size=(700, 3))
+    points = 40.0 * d / np.linalg.norm(d, axis=1, keepdims=True) * AXES + 5.0
+    ref = icosphere_reference(642)
+    cfg = scaled_epochs(ImgConfig(), 0.15)
+    cfg = replace(cfg, fine=FineConfig())
+    gen = generate(points, ref, ("global", "coarse", "fine"), cfg, seed=0, device="cpu")
+    tv, tf = geodesic_icosphere(24)
+    tv = 40.0 * tv * AXES + 5.0
+    coarse, fine = gen.stage("coarse").vertices, gen.stage("fine").vertices
+    assert fine.shape == coarse.shape
+    assert is_isomorphic(gen.faces, ref.faces, len(fine), ref.n_vertices)
+    pm_coarse = pm_distance(coarse, ref.faces, tv, tf).value
+    pm_fine = pm_distance(fine, ref.faces, tv, tf).value
+    assert pm_fine <= 1.02 * pm_coarse
+    assert self_intersections(fine, ref.faces) <= self_intersections(coarse, ref.faces)
