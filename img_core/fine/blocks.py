@@ -59,6 +59,18 @@ def point_spacing(points: np.ndarray) -> float:
     return float(np.median(d[:, 1]))
 
 
+def local_planes(points: np.ndarray, k: int = 16) -> tuple[np.ndarray, np.ndarray]:
+    """Planes fitted to each point's k nearest neighbours: centres (N, 3), unit normals (N, 3).
+
+    The centres are the neighbourhoods' means, a denoised stand-in for the points themselves.
+    """
+    p = np.asarray(points, np.float64)
+    _, nn = cKDTree(p).query(p, k=min(k, len(p)))
+    centre = p[nn].mean(axis=1)
+    _, _, vt = np.linalg.svd(p[nn] - centre[:, None], full_matrices=False)
+    return centre, vt[:, 2, :]
+
+
 def estimate_noise(points: np.ndarray, k: int = 16) -> float:
     """Robust std of the points' distances to planes fitted to their k nearest neighbours.
 
@@ -69,12 +81,8 @@ def estimate_noise(points: np.ndarray, k: int = 16) -> float:
     k = min(k, len(p))
     if k < 4:
         return 0.0
-    _, nn = cKDTree(p).query(p, k=k)
-    nb = p[nn] - p[nn].mean(axis=1, keepdims=True)
-    _, _, vt = np.linalg.svd(nb, full_matrices=False)
-    normal = vt[:, 2, :]
-    res = np.einsum("nj,nj->n", p - p[nn].mean(axis=1), normal)
-    return float(1.4826 * np.median(np.abs(res)))
+    centre, normal = local_planes(p, k)
+    return float(1.4826 * np.median(np.abs(np.einsum("nj,nj->n", p - centre, normal))))
 
 
 def default_tau_e(points: np.ndarray, config: FineConfig) -> float:

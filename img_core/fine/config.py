@@ -60,6 +60,10 @@ class FineConfig:
     """MLPs learn the displacement from the local mesh, not the position (faster, no fold-over)."""
     max_strain: float = 1.0
     """R3 - R2 may change any edge by at most this fraction of its length (fold-over guard)."""
+    holdout: float = 0.0
+    """Fraction of each local mesh's sample pairs kept out of training; a mesh whose network does
+    not bring them closer to the cloud (along the normals) keeps R2. Off: over 3 seeds 0.2 gave
+    box 0.265 vs 0.270 mm, noisy box 0.371 vs 0.365, rabbit 0.472 vs 0.457."""
     untangle: bool = True
     """Halve the displacement around every self-intersection R2 lacks, until none is left."""
     residual_gain: float = 1.0
@@ -84,6 +88,8 @@ class FineConfig:
             raise InputError("fine top_k must be >= 1 and epochs >= 0")
         if not self.max_strain > 0:
             raise InputError(f"fine max_strain must be positive (inf: off), got {self.max_strain}")
+        if not 0 <= self.holdout < 1:
+            raise InputError(f"fine holdout must be in [0, 1), got {self.holdout}")
         if not self.residual_gain > 0:
             raise InputError(f"fine residual_gain must be positive, got {self.residual_gain}")
         if self.beta_3 <= 0 or self.lr <= 0 or self.alpha < 0 or self.vertex_rows <= 0:

@@ -11,8 +11,13 @@ Phi_j, scaled to unit radius):
   local mesh holding it, plus the point itself) with alpha = 0;
 * R3: every vertex is the weighted mean of f_j(beta_3 v) over its top-k local meshes.
 
-Correspondences stay fixed. With ``residual`` (default) an MLP predicts the displacement from its
-input, so an untrained or under-trained network leaves R2 in place instead of folding it.
+Correspondences stay fixed. Departures from the paper, each an option of ``FineConfig``, all
+measured (see the report in ``bench_fine``): an MLP predicts the displacement from its input
+(``residual``, last layer zero so training starts at R2); a share of each local mesh's pairs is
+held out and a mesh whose network does not bring them closer to the cloud keeps R2
+(``holdout``); R3 - R2 may not change any edge by more than its length (``max_strain``), and the
+displacement is halved around every self-intersection R2 does not have until none is left
+(``untangle``), so R3 never has more self-intersections than R2.
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ import numpy as np
 import torch
 
 from img_core.errors import InputError
-from img_core.fine.blocks import default_tau_e, divide_into_blocks
+from img_core.fine.blocks import default_tau_e, divide_into_blocks, local_planes
 from img_core.fine.config import FineConfig
 from img_core.fine.fusion import fuse_top_k
 from img_core.fine.local_meshes import LocalMeshes, build_local_meshes, local_faces
@@ -69,6 +74,8 @@ class FineResult:
     """(V, 3) float64 the fused R3 before the strain limit and untangling (diagnostics)."""
     untangled: int
     """Vertices whose displacement the untangling reduced."""
+    rejected: int
+    """Local meshes left at R2 because their held-out pairs did not get closer to the cloud."""
 
     @property
     def loss(self) -> float:
@@ -86,6 +93,7 @@ class _Local:
     train_vertices: np.ndarray  # (n', 3) the vertices used by the alpha term, n' <= n
     samples: np.ndarray  # (m, 3) S_j (local)
     sample_point: np.ndarray  # (m,) int64 index into Phi_j of each sample's match
+    held_out: np.ndarray  # (m,) bool pairs kept out of training to check the result
     surface: np.ndarray  # (n', 3) matched polynomial-surface target of each train vertex
 
 
@@ -128,8 +136,12 @@ def _prepare(points: np.ndarray, lm: LocalMeshes, r2: np.ndarray, faces: np.ndar
     n = lm.count
     out = []
     for j in range(n):
+        m = len(samples[j])
+        held = np.zeros(m, bool)
+        n_held = round(cfg.holdout * m) if m >= 10 else 0
+        held[rng.choice(m, n_held, replace=False)] = True
         out.append(_Local(frames[j][0], frames[j][1], verts[j], train[j], samples[j], idx[j],
-                          surfs[j][idx[n + j]]))
+                          held, surfs[j][idx[n + j]]))
     return out
 
 
@@ -174,12 +186,13 @@ def _batch(locs: list[_Local], targets: list[np.ndarray], alpha: float, beta: fl
     surface samples; weights 1/m and alpha/n give the two means of loss L3."""
     ins, outs, ws = [], [], []
     for loc, t in zip(locs, targets):
-        m, n = len(loc.samples), len(loc.train_vertices) if alpha > 0 else 0
+        n = len(loc.train_vertices) if alpha > 0 else 0
         x = np.concatenate([loc.samples, loc.train_vertices[:n]])
         y = np.concatenate([t, loc.surface[:n]])
         if gain is not None:  # residual mode: the network predicts (y - x) / gain
             y = (y - x) / gain
-        w = np.concatenate([np.full(m, 1.0 / m), np.full(n, alpha / max(n, 1))])
+        fit = ~loc.held_out
+        w = np.concatenate([fit / max(int(fit.sum()), 1), np.full(n, alpha / max(n, 1))])
         ins.append(torch.as_tensor(beta * x, dtype=torch.float32))
         outs.append(torch.as_tensor(y, dtype=torch.float32))
         ws.append(torch.as_tensor(w, dtype=torch.float32)[:, None])
@@ -264,6 +277,8 @@ def fine_mapping(
         models.append(model)
 
     fused = _fused_point_targets(p, lm, locs, first, cfg.keep_point_weight)
+    normals = local_planes(p)[1] if cfg.holdout > 0 else None
+    rejected = 0
     loss2 = np.zeros(lm.count)
     final: list[np.ndarray] = [None] * lm.count  # type: ignore[list-item]
     for g, model in zip(groups, models):
@@ -275,6 +290,9 @@ def fine_mapping(
                                       "fine").cpu().numpy()
         for j, out in zip(g, _outputs(model, sub, cfg.beta_3, gain, dev)):
             final[j] = out[1]
+            if normals is not None and not _improves(p, normals, lm, j, locs[j], out[0]):
+                final[j] = r2[lm.vertices(j)]
+                rejected += 1
     t3 = time.perf_counter()
 
     fused_r3 = fuse_top_k(lm.vertex_idx, lm.vertex_weight, np.concatenate(final), len(r2),
@@ -288,12 +306,32 @@ def fine_mapping(
     return FineResult(r3, tau, blocks.count, lm.count, sizes, float(loss1.mean()),
                       float(loss2.mean()),
                       {"divide": t1 - t0, "prepare": t2 - t1, "train": t3 - t2, "fuse": t4 - t3},
-                      fused_r3, reverted)
+                      fused_r3, reverted, rejected)
 
 
 def _cloud_targets(points: np.ndarray, lm: LocalMeshes, j: int, loc: _Local) -> np.ndarray:
     """Pass-1 targets of local mesh ``j``: the matched points of Phi_j, local frame (m_j, 3)."""
     return (points[lm.points(j)][loc.sample_point] - loc.centre) * loc.scale
+
+
+def _improves(points: np.ndarray, normals: np.ndarray, lm: LocalMeshes, j: int, loc: _Local,
+              at_samples: np.ndarray) -> bool:
+    """Whether local mesh ``j``'s network brought its held-out samples closer to their points.
+
+    The distance is measured along each matched point's normal: the tangential offset of a
+    matched pair is sampling noise (about a point spacing), the normal one is the actual error.
+    (Against the neighbourhood means instead of the points, clean convex parts are judged
+    against a shrunken surface and good meshes get rejected.)
+    """
+    held = loc.held_out
+    if not held.any():
+        return True
+    ids = lm.points(j)[loc.sample_point[held]]
+    n = normals[ids]
+    before = loc.samples[held] / loc.scale + loc.centre
+    d_before = np.abs(np.einsum("ij,ij->i", before - points[ids], n)).mean()
+    d_after = np.abs(np.einsum("ij,ij->i", at_samples[held] - points[ids], n)).mean()
+    return bool(d_after < d_before)
 
 
 def _fused_point_targets(points: np.ndarray, lm: LocalMeshes, locs: list[_Local],

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 import torch
 
 from img_core.errors import InputError
 from img_core.fine.config import FineConfig
-from img_core.fine.stage import _chunks, fine_mapping
+from img_core.fine.stage import _chunks, _improves, _Local, fine_mapping
 from img_core.metrics import pm_distance, self_intersections
 from img_core.reference import geodesic_icosphere, icosphere_reference
 
@@ -36,6 +38,21 @@ def test_chunks_bound_padded_rows_and_keep_every_item():
     for g in groups:
         assert len(g) * sizes[g].max() <= 800 or len(g) == 1
         assert sizes[g].max() <= 1.25 * sizes[g].min()
+
+
+def test_holdout_verdict_looks_along_the_normals_only():
+    """Samples 0.1 above the plane z = 0 with matches a spacing away tangentially: moving them
+    onto the plane counts as better, sliding them sideways onto their matches does not."""
+    rng = np.random.default_rng(0)
+    points = np.column_stack([rng.uniform(-1, 1, (40, 2)), np.zeros(40)])
+    normals = np.tile([0.0, 0.0, 1.0], (40, 1))
+    samples = points + np.array([0.2, 0.0, 0.1])
+    lm = SimpleNamespace(points=lambda j: np.arange(40))
+    loc = _Local(np.zeros(3), 1.0, samples, samples, samples, np.arange(40),
+                 np.ones(40, bool), samples)
+    assert _improves(points, normals, lm, 0, loc, samples - np.array([0.0, 0.0, 0.1]))
+    assert not _improves(points, normals, lm, 0, loc, samples - np.array([0.2, 0.0, 0.0]))
+    assert not _improves(points, normals, lm, 0, loc, samples + np.array([0.0, 0.0, 0.05]))
 
 
 def test_untrained_residual_networks_leave_r2_in_place(case):

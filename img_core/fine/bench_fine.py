@@ -1,0 +1,95 @@
+"""Fine local mapping on its own: R2 from global + coarse once per shape, then the fine stage
+with several options and seeds. Prints one table: PM distance (mm) and self-intersections of R2
+and R3, local meshes, seconds.
+
+    python -m img_core.fine.bench_fine --shapes rabbit,box,noisybox --seeds 1,2,3 \\
+        --variant "" --variant "holdout=0" --variant "beta_3=2"
+
+A variant is a comma-separated list of FineConfig fields (Python literals). Shapes: the
+benchmark's (rabbit, maxplanck, box, ellipsoid, roundbox), plus noisybox (the authors' noised
+box cloud) and scan (their iPhone scan of the printed box).
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import time
+from collections.abc import Sequence
+from dataclasses import fields
+
+import numpy as np
+import torch
+
+from img_core import bench_data as bd
+from img_core.api import generate
+from img_core.fine.config import FineConfig
+from img_core.fine.stage import fine_mapping
+from img_core.metrics import pm_distance, self_intersections
+from img_core.reference import icosphere_reference
+
+
+def _variant(text: str) -> dict[str, object]:
+    names = {f.name for f in fields(FineConfig)}
+    out: dict[str, object] = {}
+    for item in filter(None, (t.strip() for t in text.split(","))):
+        key, _, value = item.partition("=")
+        if key.strip() not in names:
+            raise SystemExit(f"error: unknown FineConfig field {key.strip()!r}")
+        out[key.strip()] = ast.literal_eval(value.strip())
+    return out
+
+
+def _shape(name: str, data_dir) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    if name == "noisybox":
+        box = bd.load_shape("box", data_dir)
+        return bd.load_authors_noisy_box(data_dir), box.truth_vertices, box.truth_faces
+    if name == "scan":
+        s = bd.load_scan_box(data_dir)
+        return s.points, s.truth_vertices, s.truth_faces
+    s = bd.load_shape(name, data_dir)
+    return s.points, s.truth_vertices, s.truth_faces
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--shapes", default="rabbit,box,noisybox")
+    ap.add_argument("--seeds", default="1,2,3")
+    ap.add_argument("--ref-vertices", type=int, default=2562)
+    ap.add_argument("--variant", action="append", default=None)
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    variants = args.variant or [""]
+    seeds = [int(s) for s in args.seeds.split(",")]
+    data_dir = bd.default_data_dir()
+    ref = icosphere_reference(args.ref_vertices)
+    print(f"{'shape':9} {'variant':28} {'R2 PM':>7} {'R3 PM':>13} {'R2 SI':>6} {'R3 SI':>9} "
+          f"{'N_F':>4} {'fine s':>7}")
+    for name in args.shapes.split(","):
+        points, tv, tf = _shape(name, data_dir)
+        gen = generate(points, ref, ("global", "coarse"), seed=0, device="cpu")
+        norm = gen.normalization
+        r2 = norm.apply(gen.stage("coarse").vertices)
+        pm2 = pm_distance(gen.stage("coarse").vertices, ref.faces, tv, tf).value
+        si2 = self_intersections(gen.stage("coarse").vertices, ref.faces)
+        for text in variants:
+            cfg = FineConfig(**_variant(text))
+            pms, sis, secs, nfs = [], [], [], []
+            for seed in seeds:
+                t0 = time.perf_counter()
+                res = fine_mapping(norm.apply(points), ref, r2, cfg,
+                                   generator=torch.Generator().manual_seed(seed))
+                secs.append(time.perf_counter() - t0)
+                r3 = norm.invert(res.vertices)
+                pms.append(pm_distance(r3, ref.faces, tv, tf).value)
+                sis.append(self_intersections(r3, ref.faces))
+                nfs.append(res.n_local)
+            pm3 = f"{np.mean(pms):.3f}+-{np.std(pms):.3f}"
+            print(f"{name:9} {text or '(defaults)':28} {pm2:7.3f} {pm3:>13} {si2:6d} "
+                  f"{max(sis):9d} {int(np.mean(nfs)):4d} {np.mean(secs):7.1f}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
