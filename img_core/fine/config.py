@@ -73,7 +73,9 @@ class FineConfig:
     top_k: int = 3
     """Each vertex is the weighted mean of the outputs of its top_k highest-weight local meshes."""
     max_rows_per_chunk: int = 40_000
-    """Padded rows (MLPs x points) trained together; bounds memory and the Adam state."""
+    """Padded rows (MLPs x points) trained together; bounds the activations' memory."""
+    max_models_per_chunk: int = 64
+    """MLPs trained together (each holds 0.43 M parameters, 4x that with gradients and Adam)."""
 
     def __post_init__(self) -> None:
         if self.tau_e is not None and not self.tau_e > 0:

@@ -57,31 +57,80 @@ def limit_strain(base: np.ndarray, moved: np.ndarray, faces: np.ndarray, max_str
     return base + d
 
 
-def intersecting_pairs(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(P, 2) int64 pairs of triangles that intersect, sharing no vertex (as the metric counts).
+def _box_pairs(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """(P, 2) pairs i < j of axis-aligned boxes (F, 3) that overlap.
 
-    Uses ``img_core.metrics``' broad and narrow phase, so the guard and the reported
-    self-intersection count agree exactly.
+    Overlapping boxes have centres closer than the sum of their half-diagonals: a ball query
+    with twice the typical half-diagonal finds the pairs of ordinary boxes, and each of the few
+    large boxes (above the 99th percentile) queries its own radius, so one stretched triangle
+    does not blow up the query for all.
     """
-    from img_core.metrics import _candidate_pairs, _triangles_intersect
+    from scipy.spatial import cKDTree
+
+    centre, radius = 0.5 * (lo + hi), 0.5 * np.linalg.norm(hi - lo, axis=1)
+    cut = float(np.quantile(radius, 0.99))
+    tree = cKDTree(centre)
+    pairs = [tree.query_pairs(2.0 * cut, output_type="ndarray")]
+    big = np.flatnonzero(radius > cut)
+    for i in big:  # large box against ordinary ones (their radius is <= cut)
+        near = np.asarray(tree.query_ball_point(centre[i], radius[i] + cut), np.int64)
+        pairs.append(np.column_stack([np.full(len(near), i), near]))
+    bi, bj = np.triu_indices(len(big), 1)  # large against large, directly
+    pairs.append(np.column_stack([big[bi], big[bj]]))
+    pairs = np.concatenate(pairs).astype(np.int64)
+    pairs = np.unique(np.sort(pairs[pairs[:, 0] != pairs[:, 1]], axis=1), axis=0)
+    i, j = pairs[:, 0], pairs[:, 1]
+    return pairs[np.all((lo[i] <= hi[j]) & (lo[j] <= hi[i]), axis=1)]
+
+
+def _not_adjacent(pairs: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    fi, fj = faces[pairs[:, 0]], faces[pairs[:, 1]]
+    return pairs[~(fi[:, :, None] == fj[:, None, :]).any(axis=(1, 2))]
+
+
+def intersecting_pairs(vertices: np.ndarray, faces: np.ndarray,
+                       candidates: np.ndarray | None = None) -> np.ndarray:
+    """(P, 2) int64 pairs of triangles that intersect and share no vertex.
+
+    The narrow phase is ``img_core.metrics``' own, so the guard and the reported
+    self-intersection count agree. ``candidates`` (P', 2) restricts the test to those pairs.
+    """
+    from img_core.metrics import _triangles_intersect  # one definition of the test
 
     tri = vertices[faces]
-    pairs = _candidate_pairs(tri)
-    fi, fj = faces[pairs[:, 0]], faces[pairs[:, 1]]
-    pairs = pairs[~(fi[:, :, None] == fj[:, None, :]).any(axis=(1, 2))]
-    if len(pairs) == 0:
-        return pairs.reshape(0, 2).astype(np.int64)
-    return pairs[_triangles_intersect(tri[pairs[:, 0]], tri[pairs[:, 1]])].astype(np.int64)
+    if candidates is None:
+        candidates = _not_adjacent(_box_pairs(tri.min(axis=1), tri.max(axis=1)), faces)
+    if len(candidates) == 0:
+        return np.zeros((0, 2), np.int64)
+    hit = _triangles_intersect(tri[candidates[:, 0]], tri[candidates[:, 1]])
+    return candidates[hit].astype(np.int64)
+
+
+def _pairs_of(faces_idx: np.ndarray, tri: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Candidate pairs (P, 2), i < j, between the triangles ``faces_idx`` and all others."""
+    from scipy.spatial import cKDTree
+
+    lo, hi = tri.min(axis=1), tri.max(axis=1)
+    centre, radius = 0.5 * (lo + hi), 0.5 * np.linalg.norm(hi - lo, axis=1)
+    near = cKDTree(centre).query_ball_point(centre[faces_idx], radius[faces_idx] + radius.max())
+    rows = np.repeat(faces_idx, [len(n) for n in near])
+    cols = np.concatenate([np.asarray(n, np.int64) for n in near]) if len(near) else rows
+    pairs = np.unique(np.sort(np.column_stack([rows, cols]), axis=1), axis=0)
+    pairs = pairs[pairs[:, 0] != pairs[:, 1]]
+    i, j = pairs[:, 0], pairs[:, 1]
+    return _not_adjacent(pairs[np.all((lo[i] <= hi[j]) & (lo[j] <= hi[i]), axis=1)], faces)
 
 
 def untangle(base: np.ndarray, moved: np.ndarray, faces: np.ndarray,
-             rounds: int = 12) -> tuple[np.ndarray, int]:
-    """``moved`` with the displacement halved around every intersection ``base`` does not have.
+             rounds: int = 8) -> tuple[np.ndarray, int]:
+    """``moved`` with the displacement shrunk around every intersection ``base`` does not have.
 
-    Each round finds the triangle pairs that intersect in the moved mesh but not in ``base`` and
-    halves the displacement of their vertices and those vertices' neighbours; after ``rounds``
-    halvings (or in the last round) the involved vertices return to ``base``. The result has no
-    intersecting pair that ``base`` lacks, so its count is at most ``base``'s.
+    Each round finds the triangle pairs that intersect in the current mesh but not in ``base``
+    and halves the displacement of their vertices and those vertices' neighbours; from round
+    ``rounds`` on, the offending vertices return to ``base``. A new pair always has a vertex that
+    still moves (else both triangles are as in ``base``), so this ends, with no intersecting pair
+    that ``base`` lacks: the count is at most ``base``'s. After the first full test, only the
+    triangles around changed vertices are tested again.
 
     Args:
         base: (V, 3) R2. moved: (V, 3) R3. faces: (F, 3).
@@ -92,22 +141,33 @@ def untangle(base: np.ndarray, moved: np.ndarray, faces: np.ndarray,
     faces = np.asarray(faces, np.int64)
     base = np.asarray(base, np.float64)
     d = np.asarray(moved, np.float64) - base
-    own = {tuple(p) for p in intersecting_pairs(base, faces).tolist()}
+    n_f = len(faces)
+    own = intersecting_pairs(base, faces)
+    own_keys = set((own[:, 0] * n_f + own[:, 1]).tolist())
     edges = mesh_edges(faces)
+    faces_of = np.zeros(len(base), bool)
+    current = {int(a) * n_f + int(b) for a, b in intersecting_pairs(base + d, faces)}
     touched = np.zeros(len(base), bool)
     for k in range(rounds + len(base)):
-        pairs = intersecting_pairs(base + d, faces)
-        new = np.array([p for p in pairs.tolist() if tuple(p) not in own], np.int64)
+        new = np.array([key for key in current if key not in own_keys], np.int64)
         if len(new) == 0:
             break
         bad = np.zeros(len(base), bool)
-        bad[faces[new.ravel()].ravel()] = True
+        bad[faces[np.concatenate([new // n_f, new % n_f])].ravel()] = True
         ring = bad.copy()
         ring[edges[bad[edges[:, 0]], 1]] = True
         ring[edges[bad[edges[:, 1]], 0]] = True
-        touched |= ring
-        if k + 1 >= rounds:  # out of halvings: the offending vertices go back to R2
+        changed = bad if k + 1 >= rounds else ring
+        if k + 1 >= rounds:
             d[bad] = 0.0
         else:
             d[ring] *= 0.5
+        touched |= changed
+        faces_of[:] = changed
+        moved_faces = np.flatnonzero(faces_of[faces].any(axis=1))
+        gone = set(moved_faces.tolist())
+        current = {key for key in current if key // n_f not in gone and key % n_f not in gone}
+        cand = _pairs_of(moved_faces, (base + d)[faces], faces)
+        for a, b in intersecting_pairs(base + d, faces, cand):
+            current.add(int(a) * n_f + int(b))
     return base + d, int(touched.sum())

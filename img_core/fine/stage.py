@@ -163,14 +163,16 @@ def _match_grouped(xs: list[np.ndarray], ys: list[np.ndarray],
     return out
 
 
-def _chunks(sizes: np.ndarray, max_rows: int, max_ratio: float = 1.25) -> list[np.ndarray]:
-    """Indices grouped by similar size: B * (largest size) <= ``max_rows`` and the largest size
-    at most ``max_ratio`` times the smallest, so padding wastes little."""
+def _chunks(sizes: np.ndarray, max_rows: int, max_ratio: float = 1.25,
+            max_items: int | None = None) -> list[np.ndarray]:
+    """Indices grouped by similar size: B * (largest size) <= ``max_rows``, B <= ``max_items``
+    and the largest size at most ``max_ratio`` times the smallest, so padding wastes little."""
     order = np.argsort(sizes, kind="stable")
     groups, cur = [], []
     for j in order:
         size = max(int(sizes[j]), 1)
         if cur and ((len(cur) + 1) * size > max_rows
+                    or (max_items is not None and len(cur) >= max_items)
                     or size > max_ratio * max(int(sizes[cur[0]]), 1)):
             groups.append(np.array(cur))
             cur = []
@@ -249,7 +251,7 @@ def fine_mapping(
     log.info("fine: tau_e=%.4g, %d blocks, %d local meshes", tau, blocks.count, lm.count)
 
     rows = np.array([len(c.samples) + len(c.train_vertices) for c in locs])
-    groups = _chunks(rows, cfg.max_rows_per_chunk)
+    groups = _chunks(rows, cfg.max_rows_per_chunk, max_items=cfg.max_models_per_chunk)
     total = len(groups) * (cfg.epochs + cfg.epochs_second)
     done = [0]
 

@@ -38,6 +38,7 @@ def test_chunks_bound_padded_rows_and_keep_every_item():
     for g in groups:
         assert len(g) * sizes[g].max() <= 800 or len(g) == 1
         assert sizes[g].max() <= 1.25 * sizes[g].min()
+    assert max(len(g) for g in _chunks(np.full(10, 5), 10_000, max_items=3)) == 3
 
 
 def test_holdout_verdict_looks_along_the_normals_only():
