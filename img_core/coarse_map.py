@@ -27,16 +27,25 @@ class CoarseConfig:
 
     5 as in the authors' demo for clean clouds; measured on the bunny at 2,562 vertices after
     global mapping at PM 0.71 mm: coarse PM 0.50 mm at 5 against 0.64 mm at 1."""
-    epochs: int = 150
+    epochs: int = 100
     """Training steps of the first pass (targets: the local cloud)."""
-    refine_epochs: int = 100
-    """Training steps of the second pass (targets: the weight-fused outputs)."""
+    refine_epochs: int = 60
+    """Training steps of the second pass (targets: the weight-fused outputs).
+
+    Measured on the bunny from one R1 (PM 0.68 mm): 100 + 60 residual steps with cosine decay
+    0.35 mm in 59 s; the former 150 + 100 constant-rate steps of the position 0.37 mm in 87 s."""
     lr: float = 1e-3
-    """Adam learning rate."""
+    """Adam learning rate at the start of each pass."""
+    lr_final: float = 1e-4
+    """Learning rate at the end of each pass (cosine decay); 0 or less: constant ``lr``."""
     lloyd_iterations: int = 8
     """Lloyd relaxation iterations of the input samples."""
     min_points: int = 8
     """Local clouds with fewer points leave their local mesh where global mapping put it."""
+    residual: bool = True
+    """Each MLP learns the displacement of its local mesh from R1 (output added to the unenlarged
+    input, last layer zeroed so training starts at R1) instead of its position; it converges in
+    fewer steps. False: the paper's form (the position)."""
 
 
 @dataclass(frozen=True)
@@ -122,19 +131,22 @@ def coarse_mapping(
     inputs, mask = pad_sets([as_t(config.beta * p.samples) for p in patches])
     counts = mask.sum(dim=1, keepdim=True).clamp(min=1)
     loss_w = mask / counts
+    base, _ = pad_sets([as_t(p.samples if config.residual else 0 * p.samples) for p in patches])
 
     def targets_from(positions: np.ndarray) -> torch.Tensor:
         t, _ = pad_sets([as_t(p.frame.to_local(positions[m])) for p, m in zip(patches, matched)])
-        return t
+        return t - base
 
     model = BatchedMLP(len(patches), generator=generator, device=device)
+    if config.residual:
+        model.zero_output()
     train_fixed(
         model, FixedTargets(inputs, targets_from(points), loss_w), config.epochs, config.lr,
-        progress, "coarse",
+        progress, "coarse", _final_lr(config),
     )
     # Second pass: targets are the weighted fusion of all MLPs' outputs for each point.
     with torch.no_grad():
-        out = model(inputs).double().cpu().numpy()
+        out = (model(inputs) + base).double().cpu().numpy()
     rows = [(m, p.frame.to_global(out[b, : len(m)]), w)
             for b, (p, m, w) in enumerate(zip(patches, matched, weights))]
     fused_points = weighted_fusion(
@@ -146,22 +158,29 @@ def coarse_mapping(
     )
     final = train_fixed(
         model, FixedTargets(inputs, targets_from(fused_points), loss_w), config.refine_epochs,
-        config.lr, progress, "coarse (fused targets)",
+        config.lr, progress, "coarse (fused targets)", _final_lr(config),
     )
-    vertices = _fuse_vertices(model, patches, kept, reference, r1, config.beta, as_t)
+    vertices = _fuse_vertices(model, patches, kept, reference, r1, config, as_t)
     return CoarseResult(vertices=vertices, loss=float(final.mean()), trained=len(patches))
 
 
-def _fuse_vertices(model, patches, kept, reference, r1, beta, as_t) -> np.ndarray:
+def _final_lr(config: CoarseConfig) -> float | None:
+    return config.lr_final if config.lr_final > 0 else None
+
+
+def _fuse_vertices(model, patches, kept, reference, r1, config, as_t) -> np.ndarray:
     """R2: each vertex is the w_i-weighted mean of the outputs of the local MLPs containing it.
 
     Local meshes that were not trained contribute their R1 position with their weight, so the
     blend stays continuous where a part of the object is missing from the cloud.
     """
     local = reference.coarse
-    vin, _ = pad_sets([as_t(beta * p.frame.to_local(r1[p.members])) for p in patches])
+    local_vertices, _ = pad_sets([as_t(p.frame.to_local(r1[p.members])) for p in patches])
     with torch.no_grad():
-        out = model(vin).double().cpu().numpy()
+        out = model(config.beta * local_vertices)
+        if config.residual:
+            out = out + local_vertices
+        out = out.double().cpu().numpy()
     ids, vals, ws = [], [], []
     trained = set(kept)
     for b, (p, i) in enumerate(zip(patches, kept)):

@@ -8,7 +8,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from img_core.mlp import BatchedMLP, Progress
+from img_core.errors import InputError
+from img_core.mlp import BatchedMLP, FixedTargets, Progress, train_fixed
 from img_core.reference import ReferenceMesh
 from img_core.sampling import fibonacci_sphere
 from img_core.sinkhorn import SinkhornConfig, SinkhornState, match
@@ -35,6 +36,15 @@ class GlobalConfig:
     """Steps after which the normal check runs (and at the end)."""
     max_restarts: int = 3
     """Re-initialisations allowed when the normal check fails."""
+    init: str = "ellipsoid"
+    """``ellipsoid``: before the Sinkhorn training, fit f1 to map the sphere onto the cloud's
+    principal ellipsoid (``init_epochs`` steps on fixed targets, ``init_samples`` samples), so
+    that the first matchings pair up points in roughly the right directions. ``random``: start
+    from the random initialisation, as in the paper."""
+    init_epochs: int = 60
+    """Steps of the ellipsoid fit."""
+    init_samples: int = 500
+    """Sphere samples of the ellipsoid fit."""
 
 
 @dataclass(frozen=True)
@@ -64,6 +74,34 @@ def normal_agreement(before: np.ndarray, after: np.ndarray, faces: np.ndarray) -
     return float(np.mean(np.sum(vertex_normals(before, faces) * vertex_normals(after, faces), 1)))
 
 
+def principal_ellipsoid(points: np.ndarray, directions: np.ndarray) -> np.ndarray:
+    """Points of the cloud's principal ellipsoid in the unit ``directions`` (n, 3).
+
+    Centre: the cloud's mean; axes: its principal directions, semi-axes sqrt(3 lambda_k) (those
+    of an ellipsoid surface whose points have the cloud's covariance).
+    """
+    centre = points.mean(axis=0)
+    evals, evecs = np.linalg.eigh(np.cov((points - centre).T))
+    axes = np.sqrt(3.0 * np.clip(evals, 1e-12, None))
+    return centre + ((directions @ evecs) * axes) @ evecs.T
+
+
+def _fit_ellipsoid(
+    model: BatchedMLP, points: np.ndarray, config: GlobalConfig, device: torch.device
+) -> None:
+    """Train f1 on fixed targets: beta_1 * s -> the principal ellipsoid in direction s."""
+    if config.init_epochs <= 0:
+        return
+    dirs = fibonacci_sphere(config.init_samples)
+    as_t = lambda a: torch.as_tensor(a, dtype=torch.float32, device=device)[None]  # noqa: E731
+    data = FixedTargets(
+        as_t(config.beta * dirs),
+        as_t(principal_ellipsoid(points, dirs)),
+        torch.full((1, len(dirs)), 1.0 / len(dirs), device=device),
+    )
+    train_fixed(model, data, config.init_epochs, config.lr)
+
+
 def _map_vertices(model: BatchedMLP, inputs: np.ndarray, device: torch.device) -> np.ndarray:
     with torch.no_grad():
         x = torch.as_tensor(inputs, dtype=torch.float32, device=device)[None]
@@ -84,6 +122,8 @@ def global_mapping(
     Returns R1 = f1(beta_1 * V0). When the normal check fails (mean normal agreement <= 0), the
     network is re-initialised and retrained, at most ``config.max_restarts`` times.
     """
+    if config.init not in ("ellipsoid", "random"):
+        raise InputError(f"global init must be 'ellipsoid' or 'random', got {config.init!r}")
     target = torch.as_tensor(points, dtype=torch.float32, device=device)
     samples = torch.as_tensor(
         fibonacci_sphere(len(points), config.beta), dtype=torch.float32, device=device
@@ -92,6 +132,8 @@ def global_mapping(
     restarts = 0
     while True:
         model = BatchedMLP(1, generator=generator, device=device)
+        if config.init == "ellipsoid":
+            _fit_ellipsoid(model, points, config, device)
         ok, loss, losses, agreement = _train(
             model, samples, target, reference, ref_inputs, config, sinkhorn, device, progress
         )

@@ -69,6 +69,12 @@ class BatchedMLP(nn.Module):
                 w[which] = new_w[which]
                 b[which] = new_b[which]
 
+    @torch.no_grad()
+    def zero_output(self) -> None:
+        """Zero the last layer: every model outputs 0 (residual networks start at identity)."""
+        self.weights[-1].zero_()
+        self.biases[-1].zero_()
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: (B, N, in) -> (B, N, out)."""
         last = len(self.weights) - 1
@@ -132,18 +138,27 @@ def train_fixed(
     lr: float,
     progress: Progress | None = None,
     task: str = "train",
+    lr_final: float | None = None,
 ) -> torch.Tensor:
     """Train all models on fixed correspondences with one Adam; returns the final (B,) loss.
 
     Each model's loss is the paper's mean distance to its matched targets (Eq. 1 / Eq. 3).
+    With ``lr_final`` the learning rate follows a cosine decay from ``lr`` to it.
     """
     opt = torch.optim.Adam(model.parameters(), lr=lr)
+    sched = (
+        torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(epochs, 1), eta_min=lr_final)
+        if lr_final is not None
+        else None
+    )
     loss_b = torch.zeros(model.n_models)
     for epoch in range(epochs):
         opt.zero_grad(set_to_none=True)
         loss_b = per_model_loss(model(data.inputs), data)
         loss_b.sum().backward()
         opt.step()
+        if sched is not None:
+            sched.step()
         if progress is not None:
             progress(task, epoch + 1, epochs)
     with torch.no_grad():

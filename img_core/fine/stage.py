@@ -269,9 +269,7 @@ def fine_mapping(
         targets = [_cloud_targets(p, lm, j, locs[j]) for j in g]
         model = BatchedMLP(len(g), generator=gen, device=dev)
         if cfg.residual:  # start every displacement at exactly zero: R3 = R2 before training
-            with torch.no_grad():
-                model.weights[-1].zero_()
-                model.biases[-1].zero_()
+            model.zero_output()
         data = _batch(sub, targets, cfg.alpha, cfg.beta_3, gain, dev)
         loss1[g] = unit * train_fixed(model, data, cfg.epochs, cfg.lr, tick, "fine").cpu().numpy()
         for j, out in zip(g, _outputs(model, sub, cfg.beta_3, gain, dev)):

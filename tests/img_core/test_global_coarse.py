@@ -1,0 +1,125 @@
+"""Global and coarse mapping on small inputs: ellipsoid start, determinism, accuracy, errors."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from img_core.coarse_map import CoarseConfig, coarse_mapping, split_cloud
+from img_core.errors import InputError
+from img_core.global_map import (
+    GlobalConfig,
+    _fit_ellipsoid,
+    _map_vertices,
+    global_mapping,
+    normal_agreement,
+    principal_ellipsoid,
+)
+from img_core.metrics import point_to_mesh
+from img_core.mlp import BatchedMLP
+from img_core.reference import icosphere_reference
+from img_core.sinkhorn import SinkhornConfig
+
+AXES = np.array([0.9, 0.6, 0.45])
+CPU = torch.device("cpu")
+
+
+def _rotation(seed: int) -> np.ndarray:
+    q, _ = np.linalg.qr(np.random.default_rng(seed).normal(size=(3, 3)))
+    return q * np.sign(np.linalg.det(q))
+
+
+def _bumpy(n: int, seed: int, bump: float = 0.12) -> np.ndarray:
+    """``n`` points on an ellipsoid with smooth bumps, inside the unit sphere."""
+    d = np.random.default_rng(seed).normal(size=(n, 3))
+    u = d / np.linalg.norm(d, axis=1, keepdims=True)
+    r = 1 + bump * np.sin(3 * u[:, 0]) * np.cos(3 * u[:, 1])
+    return u * AXES * r[:, None] / (1 + bump)
+
+
+def _ellipsoid_level(x: np.ndarray, centre: np.ndarray, rot: np.ndarray) -> np.ndarray:
+    """|R^T (x - c) / a|: 1 on the ellipsoid of semi-axes AXES rotated by ``rot``."""
+    return np.linalg.norm((x - centre) @ rot / AXES, axis=1)
+
+
+def test_principal_ellipsoid_recovers_a_rotated_ellipsoid():
+    rot, centre = _rotation(1), np.array([0.05, -0.1, 0.02])
+    d = np.random.default_rng(0).normal(size=(4000, 3))
+    points = (d / np.linalg.norm(d, axis=1, keepdims=True) * AXES) @ rot.T + centre
+    dirs = np.random.default_rng(1).normal(size=(300, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    level = _ellipsoid_level(principal_ellipsoid(points, dirs), centre, rot)
+    assert np.abs(level - 1).max() < 0.06
+
+
+def test_ellipsoid_start_gives_an_untwisted_map_near_the_ellipsoid():
+    ref = icosphere_reference(642)
+    points = _bumpy(800, 2) @ _rotation(3).T
+    cfg = GlobalConfig()
+    model = BatchedMLP(1, generator=torch.Generator().manual_seed(0))
+    before = _map_vertices(model, cfg.beta * ref.vertices, CPU)
+    _fit_ellipsoid(model, points, cfg, CPU)
+    after = _map_vertices(model, cfg.beta * ref.vertices, CPU)
+    target = principal_ellipsoid(points, ref.vertices)
+    assert np.linalg.norm(after - target, axis=1).mean() < 0.05
+    assert np.linalg.norm(before - target, axis=1).mean() > 0.3  # the fit did the work
+    assert normal_agreement(ref.vertices, after, ref.faces) > 0.9
+
+
+@pytest.fixture(scope="module")
+def small():
+    ref = icosphere_reference(642)
+    points = _bumpy(1200, 4)
+    cfg = GlobalConfig(epochs=80, check_epochs=20)
+    runs = [
+        global_mapping(points, ref, cfg, SinkhornConfig(), torch.Generator().manual_seed(7), CPU)
+        for _ in range(2)
+    ]
+    return ref, points, runs
+
+
+def test_global_mapping_fits_the_cloud_and_repeats_with_the_seed(small):
+    ref, points, (a, b) = small
+    np.testing.assert_array_equal(a.vertices, b.vertices)
+    assert a.restarts == 0 and a.normal_agreement > 0.7
+    assert a.vertices.shape == ref.vertices.shape
+    assert len(a.losses) == 80 and a.loss < a.losses[0]
+    start = point_to_mesh(points, principal_ellipsoid(points, ref.vertices), ref.faces).mean()
+    fitted = point_to_mesh(points, a.vertices, ref.faces).mean()
+    assert fitted < 0.5 * start and fitted < 0.015
+
+
+def test_random_start_is_still_available_and_bad_init_is_refused(small):
+    ref, points, _ = small
+    cfg = GlobalConfig(epochs=5, check_epochs=5, init="random", max_restarts=0)
+    out = global_mapping(points, ref, cfg, SinkhornConfig(), torch.Generator().manual_seed(0), CPU)
+    assert np.isfinite(out.vertices).all()
+    with pytest.raises(InputError, match="init"):
+        global_mapping(points, ref, replace(cfg, init="sphere"), SinkhornConfig(),
+                       torch.Generator(), CPU)
+
+
+def test_split_cloud_gives_each_local_mesh_the_points_nearest_its_vertices(small):
+    ref, points, (r1, _) = small
+    nearest, clouds = split_cloud(points, r1.vertices, ref.coarse.members)
+    covered = np.zeros(len(points), bool)
+    for members, ids in zip(ref.coarse.members, clouds):
+        expect = np.flatnonzero(np.isin(nearest, members))
+        np.testing.assert_array_equal(ids, expect)
+        covered[ids] = True
+    assert covered.all()  # every vertex is in a local mesh, so every point is in a cloud
+
+
+def test_coarse_mapping_brings_a_crude_r1_onto_the_cloud(small):
+    ref, points, _ = small
+    r1 = principal_ellipsoid(points, ref.vertices)  # misses the bumps
+    cfg = CoarseConfig(epochs=30, refine_epochs=15)
+    out = coarse_mapping(points, ref, r1, cfg, SinkhornConfig(), torch.Generator().manual_seed(0),
+                         np.random.default_rng(0), CPU)
+    before = point_to_mesh(points, r1, ref.faces).mean()
+    after = point_to_mesh(points, out.vertices, ref.faces).mean()
+    assert out.trained == len(ref.coarse)
+    assert after < 0.6 * before
