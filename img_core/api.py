@@ -31,6 +31,7 @@ class StageResult:
     loss: float
     """Final training loss (mean matched distance, normalised units)."""
     details: dict[str, object] = field(default_factory=dict)
+    """Stage facts for the report (lengths such as the fine ``tau_e`` in input units)."""
 
 
 @dataclass(frozen=True)
@@ -111,7 +112,8 @@ def generate(
     results.append(
         StageResult(
             "global", norm.invert(g.vertices), time.perf_counter() - t0, g.loss,
-            {"restarts": g.restarts, "normal_agreement": g.normal_agreement},
+            {"restarts": g.restarts, "normal_agreement": g.normal_agreement,
+             "init": cfg.global_map.init},
         )
     )
     current = g.vertices
@@ -132,9 +134,12 @@ def generate(
         f = fine_mapping(p, ref, current, cfg.fine, cfg.sinkhorn, gen, dev, progress)
         results.append(
             StageResult(
-                "fine", norm.invert(f.vertices), time.perf_counter() - t0,
-                float(getattr(f, "loss", float("nan"))),
-                {"tau_e": f.tau_e, "blocks": f.n_blocks, "local_meshes": f.n_local},
+                "fine", norm.invert(f.vertices), time.perf_counter() - t0, f.loss_second,
+                {
+                    "tau_e": f.tau_e / norm.scale, "blocks": f.n_blocks, "local_meshes": f.n_local,
+                    "untangled_vertices": f.untangled, "rejected_local_meshes": f.rejected,
+                    "loss_first_pass": f.loss_first,
+                },
             )
         )
     return Generation(reference=ref, normalization=norm, stages=tuple(results))

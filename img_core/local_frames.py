@@ -35,24 +35,30 @@ def weighted_fusion(
     item_ids: np.ndarray,
     values: np.ndarray,
     weights: np.ndarray,
-    fallback: np.ndarray,
+    fallback: np.ndarray | None,
 ) -> np.ndarray:
-    """Weighted mean of every item's candidate values.
+    """Weighted mean of every item's candidate values (coarse fusion; fine fusion after top-k).
 
     Args:
         n_items: number of items (vertices or points).
         item_ids: (K,) item each candidate belongs to.
-        values: (K, 3) candidate positions.
+        values: (K, D) candidate positions.
         weights: (K,) candidate weights (>= 0).
-        fallback: (n_items, 3) value of items with no candidate (or zero total weight).
+        fallback: (n_items, D) value of items with no candidate (or zero total weight); NaN
+            there if None.
     Returns:
-        (n_items, 3) fused positions.
+        (n_items, D) float64 fused positions.
     """
     total = np.bincount(item_ids, weights=weights, minlength=n_items)
-    acc = np.zeros((n_items, 3))
-    for k in range(3):
-        acc[:, k] = np.bincount(item_ids, weights=weights * values[:, k], minlength=n_items)
-    out = fallback.astype(np.float64, copy=True)
+    acc = np.stack(
+        [np.bincount(item_ids, weights=weights * values[:, k], minlength=n_items)
+         for k in range(values.shape[1])],
+        axis=1,
+    )
+    if fallback is None:
+        out = np.full((n_items, values.shape[1]), np.nan)
+    else:
+        out = np.asarray(fallback, np.float64).copy()
     has = total > 0
     out[has] = acc[has] / total[has, None]
     return out

@@ -162,7 +162,7 @@ def _segments_cross(p: np.ndarray, q: np.ndarray, tri: np.ndarray) -> np.ndarray
     return ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t >= 0) & (t <= 1)
 
 
-def _triangles_intersect(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def triangles_intersect(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(P,) bool: triangles a, b (P, 3, 3) intersect (an edge of one crosses the other)."""
     hit = np.zeros(len(a), dtype=bool)
     for k in range(3):
@@ -192,6 +192,6 @@ def self_intersections(vertices: np.ndarray, faces: np.ndarray) -> int:
     count = 0
     for start in range(0, len(pairs), _PAIR_CHUNK):
         chunk = pairs[start : start + _PAIR_CHUNK]
-        count += int(_triangles_intersect(tri[chunk[:, 0]], tri[chunk[:, 1]]).sum())
+        count += int(triangles_intersect(tri[chunk[:, 0]], tri[chunk[:, 1]]).sum())
     log.debug("self-intersections: %d of %d candidate pairs", count, len(pairs))
     return count

@@ -28,7 +28,14 @@ one-to-one match 1.002-1.032 x the exact Euclidean assignment):
   extended to first order and the annealing goes on on the support. Random subsets instead of
   weighted cells, or no identity candidates, lost 10-80% of the optimal pairs.
 * Warm start: only the target potential ``g`` is reused (the source set may be resampled
-  between training steps); the sparse stage then runs at the final epsilon only.
+  between training steps); the sparse stage then runs at the final epsilon only. The sparse
+  support is reused too (``support_reuse`` times, repriced at the new positions, then rebuilt):
+  on a recorded global-mapping trajectory (bunny, 120 steps) this cut a solve from ~99 to
+  ~33 ms and brought the match from 1.30-1.53x to 1.10-1.27x the exact assignment's cost (a
+  potential is only meaningful on the support it was solved on). Global mapping PM, 400
+  steps: bunny 0.68 -> 0.59 mm, box 0.44 -> 0.31 mm. Solving each rebuilt support cold
+  matched closer still but trained worse (0.72 / 0.52 mm): consecutive matches that agree
+  with each other matter more than exactness.
 * The match is the row argmax of the plan, then, when N <= M, a greedy fix-up makes it
   one-to-one: a target claimed by several sources keeps the one with the largest plan entry and
   the others take their best free target, repeated until no target is claimed twice (costs
@@ -41,7 +48,7 @@ import logging
 import math
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -87,6 +94,10 @@ class SinkhornConfig:
     """Candidate targets kept per source (and sources per target) around the coarse plan."""
     near_neighbours: int = 2
     """Candidate targets kept per source around the point itself (identity-like pairs)."""
+    support_reuse: int = 4
+    """Warm multiscale solves may reuse the previous solve's sparse support (its pairs, repriced
+    at the new positions) this many times in a row before it is rebuilt; 0: rebuild every time.
+    The support (coarse plan and k-NN queries) is ~3/4 of a warm solve."""
 
 
 @dataclass(frozen=True)
@@ -105,6 +116,10 @@ class SinkhornState:
     """Sinkhorn iterations the solve took (all stages)."""
     support: tuple[torch.Tensor, torch.Tensor] | None = None
     """(E,) source and (E,) target indices of the plan's sparse support; None when dense."""
+    reused: int = 0
+    """Solves in a row that have used this support since it was built."""
+    edges: object | None = field(default=None, repr=False)
+    """The support in CSR form (internal), for ``SinkhornConfig.support_reuse``."""
 
 
 @dataclass(frozen=True)
@@ -139,6 +154,8 @@ def _check_config(config: SinkhornConfig) -> None:
         raise InputError(f"SinkhornConfig.scaling must be in (0, 1), got {config.scaling}")
     if config.iterations < 1 or config.stage_iterations < 0:
         raise InputError("SinkhornConfig needs iterations >= 1 and stage_iterations >= 0")
+    if config.support_reuse < 0:
+        raise InputError(f"SinkhornConfig.support_reuse must be >= 0, got {config.support_reuse}")
     if config.coarse_cell <= 0 or config.neighbours < 1 or config.near_neighbours < 0:
         raise InputError("SinkhornConfig needs coarse_cell > 0, neighbours >= 1 and "
                          "near_neighbours >= 0")
@@ -397,6 +414,15 @@ def _edges(x: torch.Tensor, y: torch.Tensor, rows: torch.Tensor, cols: torch.Ten
     )
 
 
+def _repriced(edges: _Edges, x: torch.Tensor, y: torch.Tensor) -> _Edges:
+    """The same support with its squared distances recomputed for moved sets x (N, 3), y (M, 3)."""
+    return replace(
+        edges,
+        cost=(x[edges.row] - y[edges.col]).square().sum(1),
+        t_cost=(x[edges.t_col] - y[edges.t_row]).square().sum(1),
+    )
+
+
 def _csr(offsets: torch.Tensor, index: torch.Tensor, values: torch.Tensor, shape: tuple) -> (
         torch.Tensor):
     with warnings.catch_warnings():
@@ -649,12 +675,28 @@ def match(
             f, g = f[0], g[0]
             support = None
         else:
-            edges, f, g, iterations = _multiscale(xb[0], yb[0], g0, config)
+            reuse = (
+                g0 is not None and isinstance(warm.edges, _Edges)
+                and warm.reused < config.support_reuse
+                and warm.edges.crow.shape[0] == n + 1 and warm.edges.t_crow.shape[0] == m + 1
+            )
+            if reuse:
+                edges = _repriced(warm.edges, xb[0], yb[0])
+                f, g, iterations = _solve_sparse(
+                    edges, torch.ones(n, device=x.device), torch.full((m,), n / m, device=x.device),
+                    g0, [config.epsilon], config,
+                )
+                reused = warm.reused + 1
+            else:
+                edges, f, g, iterations = _multiscale(xb[0], yb[0], g0, config)
+                reused = 0
             index = _assign_sparse(edges, xb[0], yb[0], f, g, config.one_to_one)
             support = (edges.row, edges.col)
         cost = float((x.detach() - y.detach()[index]).norm(dim=1).mean())
     state = SinkhornState(f=f, g=g, epsilon=config.epsilon, scale=float(scale[0]),
-                          iterations=iterations, support=support)
+                          iterations=iterations, support=support,
+                          reused=reused if support is not None else 0,
+                          edges=edges if support is not None else None)
     return Match(index=index, cost=cost, state=state)
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from img_core.errors import InputError
+from img_core.local_frames import weighted_fusion
 
 WEIGHT_FLOOR = 1e-4
 """Added to every weight so that a vertex covered only by mesh boundaries (weight 0) still fuses."""
@@ -52,13 +53,5 @@ def fuse_top_k(target: np.ndarray, weight: np.ndarray, values: np.ndarray, n_tar
     if (weight < 0).any() or k < 1:
         raise InputError("fusion weights must be >= 0 and k >= 1")
     keep = top_k_rows(target, weight, k)
-    t, w = target[keep], weight[keep] + WEIGHT_FLOOR
-    acc = np.zeros((n_targets, values.shape[1]))
-    np.add.at(acc, t, values[keep] * w[:, None])
-    total = np.bincount(t, weights=w, minlength=n_targets)
-    out = np.full_like(acc, np.nan)
-    has = total > 0
-    out[has] = acc[has] / total[has, None]
-    if fallback is not None:
-        out[~has] = np.asarray(fallback, np.float64)[~has]
-    return out
+    return weighted_fusion(n_targets, target[keep], values[keep], weight[keep] + WEIGHT_FLOOR,
+                           fallback)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from img_core.errors import InputError
+from img_core.metrics import triangles_intersect
 
 
 def mesh_edges(faces: np.ndarray) -> np.ndarray:
@@ -95,14 +96,13 @@ def intersecting_pairs(vertices: np.ndarray, faces: np.ndarray,
     The narrow phase is ``img_core.metrics``' own, so the guard and the reported
     self-intersection count agree. ``candidates`` (P', 2) restricts the test to those pairs.
     """
-    from img_core.metrics import _triangles_intersect  # one definition of the test
 
     tri = vertices[faces]
     if candidates is None:
         candidates = _not_adjacent(_box_pairs(tri.min(axis=1), tri.max(axis=1)), faces)
     if len(candidates) == 0:
         return np.zeros((0, 2), np.int64)
-    hit = _triangles_intersect(tri[candidates[:, 0]], tri[candidates[:, 1]])
+    hit = triangles_intersect(tri[candidates[:, 0]], tri[candidates[:, 1]])
     return candidates[hit].astype(np.int64)
 
 

@@ -202,3 +202,24 @@ def test_plan_cost_close_to_exact(dense_limit: int) -> None:
     cost = plan_cost(x, y, result.state, config)
     exact = _exact_cost(x, y)
     assert 0.98 * exact <= cost <= 1.1 * exact
+
+
+def test_support_reuse_follows_a_moving_source_and_is_rebuilt_on_schedule() -> None:
+    """A source set drifting towards its target, solved warm step after step (as in global
+    mapping): reused supports keep the match one-to-one and near the exact assignment, and the
+    support is rebuilt after ``support_reuse`` reuses."""
+    gen = torch.Generator().manual_seed(11)
+    y = _sphere(1200, gen) * torch.tensor([1.3, 1.0, 0.8])
+    start = _sphere(1200, gen)
+    config = SinkhornConfig(dense_limit=1000, support_reuse=2)
+    warm, reused, result = None, [], None
+    for t in np.linspace(0.0, 0.6, 7):
+        x = start * (1 + t * (torch.tensor([1.3, 1.0, 0.8]) - 1))  # grows towards y
+        result = match(x, y, config, warm)
+        warm = result.state
+        reused.append(warm.reused)
+        assert _is_permutation(result.index, 1200)
+    assert reused == [0, 1, 2, 0, 1, 2, 0]
+    assert result.cost <= 1.10 * _exact_cost(x, y)  # warm chains drift a little (docstring)
+    with pytest.raises(InputError, match="support_reuse"):
+        match(x, y, SinkhornConfig(support_reuse=-1))
