@@ -138,7 +138,7 @@ def generate(
                 {
                     "tau_e": f.tau_e / norm.scale, "blocks": f.n_blocks, "local_meshes": f.n_local,
                     "untangled_vertices": f.untangled, "rejected_local_meshes": f.rejected,
-                    "loss_first_pass": f.loss_first,
+                    "loss_first_pass": f.loss_first, "kept_coarse": f.kept_r2,
                 },
             )
         )

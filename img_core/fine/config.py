@@ -55,7 +55,9 @@ class FineConfig:
     keep_point_weight: float = 1.0
     """Weight of a point itself in its fused pass-2 target (outputs weigh w^F <= 1; 0: paper)."""
     lr: float = 1e-3
-    """Adam learning rate."""
+    """Adam learning rate (at the start of each pass)."""
+    lr_final: float = 0.0
+    """Learning rate at the end of each pass (cosine decay); 0 or less: constant ``lr``."""
     residual: bool = True
     """MLPs learn the displacement from the local mesh, not the position (faster, no fold-over)."""
     max_strain: float = 1.0
@@ -66,6 +68,9 @@ class FineConfig:
     box 0.265 vs 0.270 mm, noisy box 0.371 vs 0.365, rabbit 0.472 vs 0.457."""
     untangle: bool = True
     """Halve the displacement around every self-intersection R2 lacks, until none is left."""
+    keep_better: bool = True
+    """Return R2 unchanged when R3 is not closer to the cloud than R2 (mean point-to-triangle
+    distance of the cloud's points, as in report.json; no ground truth involved)."""
     residual_gain: float = 1.0
     """Residual mode: the displacement is this times the network output (smaller: gentler
     first Adam steps, which otherwise throw every vertex about by a sizeable fraction of its

@@ -37,6 +37,7 @@ from img_core.fine.fusion import fuse_top_k
 from img_core.fine.local_meshes import LocalMeshes, build_local_meshes, local_faces
 from img_core.fine.safeguard import limit_strain, untangle
 from img_core.fine.surface import fit_surface, sample_surface
+from img_core.metrics import point_to_mesh
 from img_core.mlp import BatchedMLP, FixedTargets, pad_sets, train_fixed
 from img_core.reference import ReferenceMesh
 from img_core.sampling import lloyd_samples
@@ -76,6 +77,8 @@ class FineResult:
     """Vertices whose displacement the untangling reduced."""
     rejected: int
     """Local meshes left at R2 because their held-out pairs did not get closer to the cloud."""
+    kept_r2: bool = False
+    """R3 was no closer to the cloud than R2, so R2 was returned (``keep_better``)."""
 
     @property
     def loss(self) -> float:
@@ -223,6 +226,10 @@ def _outputs(model: BatchedMLP, locs: list[_Local], beta: float, gain: float | N
     return res
 
 
+def _final_lr(cfg: FineConfig) -> float | None:
+    return cfg.lr_final if cfg.lr_final > 0 else None
+
+
 def fine_mapping(
     points: np.ndarray,
     reference: ReferenceMesh,
@@ -271,7 +278,8 @@ def fine_mapping(
         if cfg.residual:  # start every displacement at exactly zero: R3 = R2 before training
             model.zero_output()
         data = _batch(sub, targets, cfg.alpha, cfg.beta_3, gain, dev)
-        loss1[g] = unit * train_fixed(model, data, cfg.epochs, cfg.lr, tick, "fine").cpu().numpy()
+        loss1[g] = unit * train_fixed(model, data, cfg.epochs, cfg.lr, tick, "fine",
+                                      _final_lr(cfg)).cpu().numpy()
         for j, out in zip(g, _outputs(model, sub, cfg.beta_3, gain, dev)):
             first[j] = out
         models.append(model)
@@ -287,7 +295,7 @@ def fine_mapping(
                    for j in g]
         data = _batch(sub, targets, 0.0, cfg.beta_3, gain, dev)
         loss2[g] = unit * train_fixed(model, data, cfg.epochs_second, cfg.lr, tick,
-                                      "fine").cpu().numpy()
+                                      "fine", _final_lr(cfg)).cpu().numpy()
         for j, out in zip(g, _outputs(model, sub, cfg.beta_3, gain, dev)):
             final[j] = out[1]
             if normals is not None and not _improves(p, normals, lm, j, locs[j], out[0]):
@@ -301,12 +309,20 @@ def fine_mapping(
     reverted = 0
     if cfg.untangle:
         r3, reverted = untangle(r2, r3, reference.faces)
+    kept_r2 = False
+    if cfg.keep_better:
+        before = point_to_mesh(p, r2, reference.faces).mean()
+        after = point_to_mesh(p, r3, reference.faces).mean()
+        if not after < before:
+            log.info("fine: R3 is no closer to the cloud than R2 (%.4g vs %.4g); keeping R2",
+                     after, before)
+            r3, kept_r2 = r2.copy(), True
     t4 = time.perf_counter()
     sizes = np.column_stack([np.diff(lm.vertex_ptr), np.diff(lm.point_ptr)])
     return FineResult(r3, tau, blocks.count, lm.count, sizes, float(loss1.mean()),
                       float(loss2.mean()),
                       {"divide": t1 - t0, "prepare": t2 - t1, "train": t3 - t2, "fuse": t4 - t3},
-                      fused_r3, reverted, rejected)
+                      fused_r3, reverted, rejected, kept_r2)
 
 
 def _cloud_targets(points: np.ndarray, lm: LocalMeshes, j: int, loc: _Local) -> np.ndarray:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from types import SimpleNamespace
 
 import numpy as np
@@ -74,6 +75,23 @@ def test_fine_mapping_brings_r2_closer_to_the_surface(case):
     assert after < 0.7 * before
     assert self_intersections(res.vertices, ref.faces) <= self_intersections(r2, ref.faces)
     assert set(res.seconds) == {"divide", "prepare", "train", "fuse"}
+    assert not res.kept_r2
+
+
+def test_fine_mapping_keeps_an_r2_it_cannot_improve(case):
+    """R2 exactly on the sampled ellipsoid: a few steps at a high learning rate only shake it,
+    so R2 comes back unchanged; without the check the shaken mesh is returned."""
+    ref, points, _, tv, tf = case
+    u = ref.directions
+    exact = u / np.sqrt(((u / AXES) ** 2).sum(axis=1))[:, None]
+    cfg = FineConfig(epochs=3, epochs_second=0, lr=1e-2, max_strain=np.inf, untangle=False)
+    kept = fine_mapping(points, ref, exact, cfg, generator=torch.Generator().manual_seed(2))
+    assert kept.kept_r2 and np.array_equal(kept.vertices, exact)
+    shaken = fine_mapping(points, ref, exact, replace(cfg, keep_better=False),
+                          generator=torch.Generator().manual_seed(2))
+    assert not shaken.kept_r2
+    assert pm_distance(shaken.vertices, ref.faces, tv, tf).value > pm_distance(
+        exact, ref.faces, tv, tf).value
 
 
 def test_bad_inputs_raise(case):
@@ -86,7 +104,6 @@ def test_bad_inputs_raise(case):
 
 @pytest.mark.slow
 def test_generate_with_fine_keeps_isomorphism_and_does_not_lose_accuracy():
-    from dataclasses import replace
 
     from img_core.api import generate
     from img_core.config import ImgConfig, scaled_epochs
