@@ -104,7 +104,6 @@ def test_bad_inputs_raise(case):
 
 @pytest.mark.slow
 def test_generate_with_fine_keeps_isomorphism_and_does_not_lose_accuracy():
-
     from img_core.api import generate
     from img_core.config import ImgConfig, scaled_epochs
     from img_core.metrics import is_isomorphic
