@@ -127,10 +127,11 @@ def untangle(base: np.ndarray, moved: np.ndarray, faces: np.ndarray,
 
     Each round finds the triangle pairs that intersect in the current mesh but not in ``base``
     and halves the displacement of their vertices and those vertices' neighbours; from round
-    ``rounds`` on, the offending vertices return to ``base``. A new pair always has a vertex that
-    still moves (else both triangles are as in ``base``), so this ends, with no intersecting pair
-    that ``base`` lacks: the count is at most ``base``'s. After the first full test, only the
-    triangles around changed vertices are tested again.
+    ``rounds`` on, those vertices and neighbours return to ``base`` (returning only the
+    offending vertices took minutes of one-pair-at-a-time rounds at 36,002 vertices). A new
+    pair always has a vertex that still moves (else both triangles are as in ``base``), so this
+    ends, with no intersecting pair that ``base`` lacks: the count is at most ``base``'s. After
+    the first full test, only the triangles around changed vertices are tested again.
 
     Args:
         base: (V, 3) R2. moved: (V, 3) R3. faces: (F, 3).
@@ -157,9 +158,9 @@ def untangle(base: np.ndarray, moved: np.ndarray, faces: np.ndarray,
         ring = bad.copy()
         ring[edges[bad[edges[:, 0]], 1]] = True
         ring[edges[bad[edges[:, 1]], 0]] = True
-        changed = bad if k + 1 >= rounds else ring
+        changed = ring
         if k + 1 >= rounds:
-            d[bad] = 0.0
+            d[ring] = 0.0
         else:
             d[ring] *= 0.5
         touched |= changed

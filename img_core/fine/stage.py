@@ -307,22 +307,29 @@ def fine_mapping(
                           cfg.top_k, fallback=r2)
     r3 = limit_strain(r2, fused_r3, reference.faces, cfg.max_strain)
     reverted = 0
-    if cfg.untangle:
+    # keep_better is checked before untangling too: when R3 is no better, skip that work.
+    kept_r2 = cfg.keep_better and not _closer(p, r3, r2, reference.faces)
+    if cfg.untangle and not kept_r2:
         r3, reverted = untangle(r2, r3, reference.faces)
-    kept_r2 = False
-    if cfg.keep_better:
-        before = point_to_mesh(p, r2, reference.faces).mean()
-        after = point_to_mesh(p, r3, reference.faces).mean()
-        if not after < before:
-            log.info("fine: R3 is no closer to the cloud than R2 (%.4g vs %.4g); keeping R2",
-                     after, before)
-            r3, kept_r2 = r2.copy(), True
+        kept_r2 = cfg.keep_better and not _closer(p, r3, r2, reference.faces)
+    if kept_r2:
+        r3 = r2.copy()
     t4 = time.perf_counter()
     sizes = np.column_stack([np.diff(lm.vertex_ptr), np.diff(lm.point_ptr)])
     return FineResult(r3, tau, blocks.count, lm.count, sizes, float(loss1.mean()),
                       float(loss2.mean()),
                       {"divide": t1 - t0, "prepare": t2 - t1, "train": t3 - t2, "fuse": t4 - t3},
                       fused_r3, reverted, rejected, kept_r2)
+
+
+def _closer(points: np.ndarray, mesh: np.ndarray, than: np.ndarray, faces: np.ndarray) -> bool:
+    """Whether the cloud's mean point-to-triangle distance to ``mesh`` is below that to ``than``."""
+    after = point_to_mesh(points, mesh, faces).mean()
+    before = point_to_mesh(points, than, faces).mean()
+    if not after < before:
+        log.info("fine: R3 is no closer to the cloud than R2 (%.4g vs %.4g); keeping R2",
+                 after, before)
+    return bool(after < before)
 
 
 def _cloud_targets(points: np.ndarray, lm: LocalMeshes, j: int, loc: _Local) -> np.ndarray:
