@@ -127,18 +127,33 @@ def is_isomorphic(
     return bool(np.array_equal(_canonical_faces(faces), _canonical_faces(reference_faces)))
 
 
+def overlapping_boxes(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """(P, 2) pairs i < j of axis-aligned boxes (F, 3) that overlap.
+
+    Overlapping boxes have centres closer than the sum of their half-diagonals: a ball query
+    with twice the typical half-diagonal finds the pairs of ordinary boxes, and each of the few
+    large boxes (above the 99th percentile) queries its own radius, so one stretched triangle
+    does not blow up the query for all.
+    """
+    centre, radius = 0.5 * (lo + hi), 0.5 * np.linalg.norm(hi - lo, axis=1)
+    cut = float(np.quantile(radius, 0.99))
+    tree = cKDTree(centre)
+    pairs = [tree.query_pairs(2.0 * cut, output_type="ndarray")]
+    big = np.flatnonzero(radius > cut)
+    for i in big:  # large box against ordinary ones (their radius is <= cut)
+        near = np.asarray(tree.query_ball_point(centre[i], radius[i] + cut), np.int64)
+        pairs.append(np.column_stack([np.full(len(near), i), near]))
+    bi, bj = np.triu_indices(len(big), 1)  # large against large, directly
+    pairs.append(np.column_stack([big[bi], big[bj]]))
+    pairs = np.concatenate(pairs).astype(np.int64)
+    pairs = np.unique(np.sort(pairs[pairs[:, 0] != pairs[:, 1]], axis=1), axis=0)
+    i, j = pairs[:, 0], pairs[:, 1]
+    return pairs[np.all((lo[i] <= hi[j]) & (lo[j] <= hi[i]), axis=1)]
+
+
 def _candidate_pairs(tri: np.ndarray) -> np.ndarray:
     """(P, 2) pairs of triangles (F, 3, 3) whose bounding boxes overlap (broad phase)."""
-    centre = tri.mean(1)
-    radius = np.linalg.norm(tri - centre[:, None], axis=2).max(1)
-    # Bounding spheres overlap only within the largest radius sum: a ball query finds them all.
-    pairs = cKDTree(centre).query_pairs(2.0 * float(radius.max()), output_type="ndarray")
-    i, j = pairs[:, 0], pairs[:, 1]
-    near = np.linalg.norm(centre[i] - centre[j], axis=1) <= radius[i] + radius[j]
-    i, j = i[near], j[near]
-    lo, hi = tri.min(1), tri.max(1)
-    boxes = np.all((lo[i] <= hi[j]) & (lo[j] <= hi[i]), axis=1)
-    return np.stack([i[boxes], j[boxes]], 1)
+    return overlapping_boxes(tri.min(1), tri.max(1))
 
 
 def _segments_cross(p: np.ndarray, q: np.ndarray, tri: np.ndarray) -> np.ndarray:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from img_core.errors import InputError
-from img_core.metrics import triangles_intersect
+from img_core.metrics import overlapping_boxes, triangles_intersect
 
 
 def mesh_edges(faces: np.ndarray) -> np.ndarray:
@@ -58,32 +58,6 @@ def limit_strain(base: np.ndarray, moved: np.ndarray, faces: np.ndarray, max_str
     return base + d
 
 
-def _box_pairs(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """(P, 2) pairs i < j of axis-aligned boxes (F, 3) that overlap.
-
-    Overlapping boxes have centres closer than the sum of their half-diagonals: a ball query
-    with twice the typical half-diagonal finds the pairs of ordinary boxes, and each of the few
-    large boxes (above the 99th percentile) queries its own radius, so one stretched triangle
-    does not blow up the query for all.
-    """
-    from scipy.spatial import cKDTree
-
-    centre, radius = 0.5 * (lo + hi), 0.5 * np.linalg.norm(hi - lo, axis=1)
-    cut = float(np.quantile(radius, 0.99))
-    tree = cKDTree(centre)
-    pairs = [tree.query_pairs(2.0 * cut, output_type="ndarray")]
-    big = np.flatnonzero(radius > cut)
-    for i in big:  # large box against ordinary ones (their radius is <= cut)
-        near = np.asarray(tree.query_ball_point(centre[i], radius[i] + cut), np.int64)
-        pairs.append(np.column_stack([np.full(len(near), i), near]))
-    bi, bj = np.triu_indices(len(big), 1)  # large against large, directly
-    pairs.append(np.column_stack([big[bi], big[bj]]))
-    pairs = np.concatenate(pairs).astype(np.int64)
-    pairs = np.unique(np.sort(pairs[pairs[:, 0] != pairs[:, 1]], axis=1), axis=0)
-    i, j = pairs[:, 0], pairs[:, 1]
-    return pairs[np.all((lo[i] <= hi[j]) & (lo[j] <= hi[i]), axis=1)]
-
-
 def _not_adjacent(pairs: np.ndarray, faces: np.ndarray) -> np.ndarray:
     fi, fj = faces[pairs[:, 0]], faces[pairs[:, 1]]
     return pairs[~(fi[:, :, None] == fj[:, None, :]).any(axis=(1, 2))]
@@ -99,7 +73,7 @@ def intersecting_pairs(vertices: np.ndarray, faces: np.ndarray,
 
     tri = vertices[faces]
     if candidates is None:
-        candidates = _not_adjacent(_box_pairs(tri.min(axis=1), tri.max(axis=1)), faces)
+        candidates = _not_adjacent(overlapping_boxes(tri.min(axis=1), tri.max(axis=1)), faces)
     if len(candidates) == 0:
         return np.zeros((0, 2), np.int64)
     hit = triangles_intersect(tri[candidates[:, 0]], tri[candidates[:, 1]])

@@ -126,3 +126,17 @@ def test_pushed_through_vertex_counts() -> None:
 def test_invalid_inputs_raise(call, message: str) -> None:
     with pytest.raises(InputError, match=message):
         call()
+
+
+def test_box_overlaps_match_brute_force_with_a_few_huge_boxes():
+    from img_core.metrics import overlapping_boxes
+
+    rng = np.random.default_rng(5)
+    lo = rng.uniform(0, 10, (600, 3))
+    size = rng.uniform(0.05, 0.4, (600, 1)) * np.ones(3)
+    size[:4] = 6.0  # stretched triangles: their boxes span much of the scene
+    hi = lo + size
+    found = {tuple(p) for p in overlapping_boxes(lo, hi).tolist()}
+    hit = np.all((lo[:, None] <= hi[None]) & (lo[None] <= hi[:, None]), axis=2)
+    i, j = np.nonzero(np.triu(hit, 1))
+    assert found == set(zip(i.tolist(), j.tolist()))
