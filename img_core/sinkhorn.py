@@ -4,9 +4,9 @@ Used by global mapping at every training step (N = M ~ 2,500 points: ``match``, 
 start) and once per local mesh by coarse/fine mapping (many small ragged problems:
 ``match_batched``, one padded dense batch with masks).
 
-Choices, measured with ``python -m img_core.bench_sinkhorn`` (2-core shared CPU, 1 thread,
-CPU ms; 2,500 x 2,500: dense 410-540 ms, multiscale cold 43-79 ms, warm 31-54 ms; cost of the
-one-to-one match 1.002-1.032 x the exact Euclidean assignment):
+Choices, measured with ``python -m img_core.bench_sinkhorn`` (2-core CPU, 1 thread, CPU ms;
+2,500 x 2,500: dense 270-360 ms, multiscale cold 40-51 ms, warm with the support reused 6-13 ms;
+cost of the one-to-one match 1.002-1.033 x the exact Euclidean assignment):
 
 * Both sets are normalised jointly (same centre and scale) into the unit sphere, so ``epsilon``
   is in squared normalised distance, as in the authors' reference (eps = 1e-3).
