@@ -123,7 +123,7 @@ def generate(
         results.append(
             StageResult(
                 "coarse", norm.invert(c.vertices), time.perf_counter() - t0, c.loss,
-                {"local_meshes_trained": c.trained},
+                {"local_meshes_trained": c.trained, "kept_global": c.kept_r1},
             )
         )
         current = c.vertices

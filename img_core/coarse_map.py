@@ -10,6 +10,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from img_core.local_frames import LocalFrame, local_frame, weighted_fusion
+from img_core.metrics import closer_to_cloud
 from img_core.mlp import BatchedMLP, FixedTargets, Progress, pad_sets, train_fixed
 from img_core.reference import ReferenceMesh
 from img_core.sampling import lloyd_samples
@@ -42,6 +43,12 @@ class CoarseConfig:
     """Lloyd relaxation iterations of the input samples."""
     min_points: int = 8
     """Local clouds with fewer points leave their local mesh where global mapping put it."""
+    keep_better: bool = True
+    """Return R1 unchanged when R2 is no closer to the cloud than R1 (mean point-to-triangle
+    distance of the cloud's points; no ground truth). On the sample recording's fused cloud
+    (``make demo``) R2 was farther from it than R1: 0.44 against 0.34 mm, with 87 new
+    self-intersections. It does not fire on the iPhone box scan, where R2 fits the scan's
+    points better but the cube worse (1.56 against 1.41 mm)."""
     residual: bool = True
     """Each MLP learns the displacement of its local mesh from R1 (output added to the unenlarged
     input, last layer zeroed so training starts at R1) instead of its position; it converges in
@@ -56,6 +63,8 @@ class CoarseResult:
     loss: float
     trained: int
     """Local meshes that had enough points to train."""
+    kept_r1: bool = False
+    """R2 was no closer to the cloud than R1, so R1 was returned (``keep_better``)."""
 
 
 @dataclass(frozen=True)
@@ -161,7 +170,15 @@ def coarse_mapping(
         config.lr, progress, "coarse (fused targets)", _final_lr(config),
     )
     vertices = _fuse_vertices(model, patches, kept, reference, r1, config, as_t)
-    return CoarseResult(vertices=vertices, loss=float(final.mean()), trained=len(patches))
+    kept_r1 = False
+    if config.keep_better:
+        closer, after, before = closer_to_cloud(points, vertices, r1, reference.faces)
+        if not closer:
+            log.info("coarse: R2 is no closer to the cloud than R1 (%.4g vs %.4g); keeping R1",
+                     after, before)
+            vertices, kept_r1 = r1.copy(), True
+    return CoarseResult(vertices=vertices, loss=float(final.mean()), trained=len(patches),
+                        kept_r1=kept_r1)
 
 
 def _final_lr(config: CoarseConfig) -> float | None:

@@ -37,7 +37,7 @@ from img_core.fine.fusion import fuse_top_k
 from img_core.fine.local_meshes import LocalMeshes, build_local_meshes, local_faces
 from img_core.fine.safeguard import limit_strain, untangle
 from img_core.fine.surface import fit_surface, sample_surface
-from img_core.metrics import point_to_mesh
+from img_core.metrics import closer_to_cloud
 from img_core.mlp import BatchedMLP, FixedTargets, pad_sets, train_fixed
 from img_core.reference import ReferenceMesh
 from img_core.sampling import lloyd_samples
@@ -323,13 +323,11 @@ def fine_mapping(
 
 
 def _closer(points: np.ndarray, mesh: np.ndarray, than: np.ndarray, faces: np.ndarray) -> bool:
-    """Whether the cloud's mean point-to-triangle distance to ``mesh`` is below that to ``than``."""
-    after = point_to_mesh(points, mesh, faces).mean()
-    before = point_to_mesh(points, than, faces).mean()
-    if not after < before:
+    closer, after, before = closer_to_cloud(points, mesh, than, faces)
+    if not closer:
         log.info("fine: R3 is no closer to the cloud than R2 (%.4g vs %.4g); keeping R2",
                  after, before)
-    return bool(after < before)
+    return closer
 
 
 def _cloud_targets(points: np.ndarray, lm: LocalMeshes, j: int, loc: _Local) -> np.ndarray:

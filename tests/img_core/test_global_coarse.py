@@ -123,3 +123,23 @@ def test_coarse_mapping_brings_a_crude_r1_onto_the_cloud(small):
     after = point_to_mesh(points, out.vertices, ref.faces).mean()
     assert out.trained == len(ref.coarse)
     assert after < 0.6 * before
+
+
+def test_coarse_mapping_keeps_an_r1_it_cannot_improve():
+    """R1 exactly on the sampled ellipsoid: a few high-rate steps only shake it, so R1 comes
+    back unchanged; without the check the shaken mesh is returned."""
+    ref = icosphere_reference(642)
+    d = np.random.default_rng(8).normal(size=(1500, 3))
+    points = d / np.linalg.norm(d, axis=1, keepdims=True) * AXES
+    u = ref.directions
+    r1 = u / np.sqrt(((u / AXES) ** 2).sum(axis=1))[:, None]
+    cfg = CoarseConfig(epochs=3, refine_epochs=0, lr=1e-2, lr_final=0.0)
+    run = lambda c: coarse_mapping(  # noqa: E731
+        points, ref, r1, c, SinkhornConfig(), torch.Generator().manual_seed(0),
+        np.random.default_rng(0), CPU)
+    kept = run(cfg)
+    assert kept.kept_r1 and np.array_equal(kept.vertices, r1)
+    shaken = run(replace(cfg, keep_better=False))
+    assert not shaken.kept_r1
+    assert point_to_mesh(points, shaken.vertices, ref.faces).mean() > point_to_mesh(
+        points, r1, ref.faces).mean()
