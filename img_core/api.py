@@ -134,7 +134,7 @@ def generate(
         f = fine_mapping(p, ref, current, cfg.fine, cfg.sinkhorn, gen, dev, progress)
         results.append(
             StageResult(
-                "fine", norm.invert(f.vertices), time.perf_counter() - t0, f.loss_second,
+                "fine", norm.invert(f.vertices), time.perf_counter() - t0, f.loss,
                 {
                     "tau_e": f.tau_e / norm.scale, "blocks": f.n_blocks, "local_meshes": f.n_local,
                     "untangled_vertices": f.untangled, "rejected_local_meshes": f.rejected,

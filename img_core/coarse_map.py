@@ -10,7 +10,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from img_core.local_frames import LocalFrame, local_frame, weighted_fusion
-from img_core.metrics import closer_to_cloud
+from img_core.metrics import pm_distance_to_points
 from img_core.mlp import BatchedMLP, FixedTargets, Progress, pad_sets, train_fixed
 from img_core.reference import ReferenceMesh
 from img_core.sampling import lloyd_samples
@@ -151,7 +151,7 @@ def coarse_mapping(
         model.zero_output()
     train_fixed(
         model, FixedTargets(inputs, targets_from(points), loss_w), config.epochs, config.lr,
-        progress, "coarse", _final_lr(config),
+        progress, "coarse", config.lr_final,
     )
     # Second pass: targets are the weighted fusion of all MLPs' outputs for each point.
     with torch.no_grad():
@@ -167,22 +167,19 @@ def coarse_mapping(
     )
     final = train_fixed(
         model, FixedTargets(inputs, targets_from(fused_points), loss_w), config.refine_epochs,
-        config.lr, progress, "coarse (fused targets)", _final_lr(config),
+        config.lr, progress, "coarse (fused targets)", config.lr_final,
     )
     vertices = _fuse_vertices(model, patches, kept, reference, r1, config, as_t)
     kept_r1 = False
     if config.keep_better:
-        closer, after, before = closer_to_cloud(points, vertices, r1, reference.faces)
-        if not closer:
+        after = pm_distance_to_points(vertices, reference.faces, points)
+        before = pm_distance_to_points(r1, reference.faces, points)
+        if not after < before:
             log.info("coarse: R2 is no closer to the cloud than R1 (%.4g vs %.4g); keeping R1",
                      after, before)
             vertices, kept_r1 = r1.copy(), True
     return CoarseResult(vertices=vertices, loss=float(final.mean()), trained=len(patches),
                         kept_r1=kept_r1)
-
-
-def _final_lr(config: CoarseConfig) -> float | None:
-    return config.lr_final if config.lr_final > 0 else None
 
 
 def _fuse_vertices(model, patches, kept, reference, r1, config, as_t) -> np.ndarray:

@@ -90,19 +90,6 @@ def pm_distance_to_points(vertices: np.ndarray, faces: np.ndarray, points: np.nd
     return float(point_to_mesh(points, vertices, faces).mean())
 
 
-def closer_to_cloud(
-    points: np.ndarray, vertices: np.ndarray, than: np.ndarray, faces: np.ndarray
-) -> tuple[bool, float, float]:
-    """Whether mesh ``vertices`` is closer to ``points`` than mesh ``than`` (same ``faces``).
-
-    Compares the cloud's mean point-to-triangle distance to each; returns (closer, distance to
-    ``vertices``, distance to ``than``). Used to keep a stage's input when its output fits worse.
-    """
-    after = float(point_to_mesh(points, vertices, faces).mean())
-    before = float(point_to_mesh(points, than, faces).mean())
-    return after < before, after, before
-
-
 def chamfer(a: np.ndarray, b: np.ndarray) -> float:
     """Symmetric Chamfer distance: the mean of the two nearest-neighbour mean distances.
 

@@ -143,12 +143,13 @@ def train_fixed(
     """Train all models on fixed correspondences with one Adam; returns the final (B,) loss.
 
     Each model's loss is the paper's mean distance to its matched targets (Eq. 1 / Eq. 3).
-    With ``lr_final`` the learning rate follows a cosine decay from ``lr`` to it.
+    With ``lr_final`` > 0 the learning rate follows a cosine decay from ``lr`` to it; None or
+    <= 0 keeps ``lr`` constant.
     """
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     sched = (
         torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(epochs, 1), eta_min=lr_final)
-        if lr_final is not None
+        if lr_final is not None and lr_final > 0
         else None
     )
     loss_b = torch.zeros(model.n_models)

@@ -673,7 +673,7 @@ def match(
             f, g, iterations = _solve(xb, yb, mx, my, g_init, epsilons, config)
             index = _assign(xb, yb, mx, my, f, g, config.one_to_one)[0]
             f, g = f[0], g[0]
-            support = None
+            support, edges, reused = None, None, 0
         else:
             reuse = (
                 g0 is not None and isinstance(warm.edges, _Edges)
@@ -694,9 +694,7 @@ def match(
             support = (edges.row, edges.col)
         cost = float((x.detach() - y.detach()[index]).norm(dim=1).mean())
     state = SinkhornState(f=f, g=g, epsilon=config.epsilon, scale=float(scale[0]),
-                          iterations=iterations, support=support,
-                          reused=reused if support is not None else 0,
-                          edges=edges if support is not None else None)
+                          iterations=iterations, support=support, reused=reused, edges=edges)
     return Match(index=index, cost=cost, state=state)
 
 

@@ -120,7 +120,6 @@ def untangle(base: np.ndarray, moved: np.ndarray, faces: np.ndarray,
     own = intersecting_pairs(base, faces)
     own_keys = set((own[:, 0] * n_f + own[:, 1]).tolist())
     edges = mesh_edges(faces)
-    faces_of = np.zeros(len(base), bool)
     current = {int(a) * n_f + int(b) for a, b in intersecting_pairs(base + d, faces)}
     touched = np.zeros(len(base), bool)
     for k in range(rounds + len(base)):
@@ -132,14 +131,12 @@ def untangle(base: np.ndarray, moved: np.ndarray, faces: np.ndarray,
         ring = bad.copy()
         ring[edges[bad[edges[:, 0]], 1]] = True
         ring[edges[bad[edges[:, 1]], 0]] = True
-        changed = ring
         if k + 1 >= rounds:
             d[ring] = 0.0
         else:
             d[ring] *= 0.5
-        touched |= changed
-        faces_of[:] = changed
-        moved_faces = np.flatnonzero(faces_of[faces].any(axis=1))
+        touched |= ring
+        moved_faces = np.flatnonzero(ring[faces].any(axis=1))
         gone = set(moved_faces.tolist())
         current = {key for key in current if key // n_f not in gone and key % n_f not in gone}
         cand = _pairs_of(moved_faces, (base + d)[faces], faces)

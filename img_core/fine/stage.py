@@ -37,7 +37,7 @@ from img_core.fine.fusion import fuse_top_k
 from img_core.fine.local_meshes import LocalMeshes, build_local_meshes, local_faces
 from img_core.fine.safeguard import limit_strain, untangle
 from img_core.fine.surface import fit_surface, sample_surface
-from img_core.metrics import closer_to_cloud
+from img_core.metrics import pm_distance_to_points
 from img_core.mlp import BatchedMLP, FixedTargets, pad_sets, train_fixed
 from img_core.reference import ReferenceMesh
 from img_core.sampling import lloyd_samples
@@ -226,10 +226,6 @@ def _outputs(model: BatchedMLP, locs: list[_Local], beta: float, gain: float | N
     return res
 
 
-def _final_lr(cfg: FineConfig) -> float | None:
-    return cfg.lr_final if cfg.lr_final > 0 else None
-
-
 def fine_mapping(
     points: np.ndarray,
     reference: ReferenceMesh,
@@ -279,7 +275,7 @@ def fine_mapping(
             model.zero_output()
         data = _batch(sub, targets, cfg.alpha, cfg.beta_3, gain, dev)
         loss1[g] = unit * train_fixed(model, data, cfg.epochs, cfg.lr, tick, "fine",
-                                      _final_lr(cfg)).cpu().numpy()
+                                      cfg.lr_final).cpu().numpy()
         for j, out in zip(g, _outputs(model, sub, cfg.beta_3, gain, dev)):
             first[j] = out
         models.append(model)
@@ -295,7 +291,7 @@ def fine_mapping(
                    for j in g]
         data = _batch(sub, targets, 0.0, cfg.beta_3, gain, dev)
         loss2[g] = unit * train_fixed(model, data, cfg.epochs_second, cfg.lr, tick,
-                                      "fine", _final_lr(cfg)).cpu().numpy()
+                                      "fine", cfg.lr_final).cpu().numpy()
         for j, out in zip(g, _outputs(model, sub, cfg.beta_3, gain, dev)):
             final[j] = out[1]
             if normals is not None and not _improves(p, normals, lm, j, locs[j], out[0]):
@@ -308,10 +304,11 @@ def fine_mapping(
     r3 = limit_strain(r2, fused_r3, reference.faces, cfg.max_strain)
     reverted = 0
     # keep_better is checked before untangling too: when R3 is no better, skip that work.
-    kept_r2 = cfg.keep_better and not _closer(p, r3, r2, reference.faces)
+    r2_distance = pm_distance_to_points(r2, reference.faces, p) if cfg.keep_better else 0.0
+    kept_r2 = cfg.keep_better and not _closer(p, r3, reference.faces, r2_distance)
     if cfg.untangle and not kept_r2:
         r3, reverted = untangle(r2, r3, reference.faces)
-        kept_r2 = cfg.keep_better and not _closer(p, r3, r2, reference.faces)
+        kept_r2 = cfg.keep_better and not _closer(p, r3, reference.faces, r2_distance)
     if kept_r2:
         r3 = r2.copy()
     t4 = time.perf_counter()
@@ -322,12 +319,13 @@ def fine_mapping(
                       fused_r3, reverted, rejected, kept_r2)
 
 
-def _closer(points: np.ndarray, mesh: np.ndarray, than: np.ndarray, faces: np.ndarray) -> bool:
-    closer, after, before = closer_to_cloud(points, mesh, than, faces)
-    if not closer:
+def _closer(points: np.ndarray, r3: np.ndarray, faces: np.ndarray, r2_distance: float) -> bool:
+    """Whether the cloud's mean distance to R3 is below ``r2_distance`` (its distance to R2)."""
+    distance = pm_distance_to_points(r3, faces, points)
+    if not distance < r2_distance:
         log.info("fine: R3 is no closer to the cloud than R2 (%.4g vs %.4g); keeping R2",
-                 after, before)
-    return closer
+                 distance, r2_distance)
+    return distance < r2_distance
 
 
 def _cloud_targets(points: np.ndarray, lm: LocalMeshes, j: int, loc: _Local) -> np.ndarray:
