@@ -62,9 +62,10 @@ def build_parser() -> argparse.ArgumentParser:
     mesh.add_argument(
         "--threads",
         type=int,
-        default=1,
+        default=0,
         metavar="N",
-        help="CPU threads for torch (default 1: fastest on small shared CPUs; 0 = torch's choice)",
+        help="CPU threads for torch (default 0: torch's choice, one per core; "
+        "1 when other work shares the CPU)",
     )
     mesh.add_argument(
         "--device", choices=("auto", "cpu", "cuda"), default="auto", help="torch device"
