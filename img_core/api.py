@@ -139,6 +139,7 @@ def generate(
                     "tau_e": f.tau_e / norm.scale, "blocks": f.n_blocks, "local_meshes": f.n_local,
                     "untangled_vertices": f.untangled, "rejected_local_meshes": f.rejected,
                     "loss_first_pass": f.loss_first, "kept_coarse": f.kept_r2,
+                    "noise_spacings": f.noise, "skipped_noisy": f.skipped,
                 },
             )
         )

@@ -7,7 +7,9 @@ and R3, local meshes, seconds.
 
 A variant is a comma-separated list of FineConfig fields (Python literals). Shapes: the
 benchmark's (rabbit, maxplanck, box, ellipsoid, roundbox), plus noisybox (the authors' noised
-box cloud) and scan (their iPhone scan of the printed box).
+box cloud), scan (their iPhone scan of the printed box) and SHAPE:DELTA:SIGMA (the benchmark's
+noise, e.g. rabbit:40:3). ``--cache DIR`` keeps each shape's R2 there, so later runs skip
+global and coarse mapping.
 """
 
 from __future__ import annotations
@@ -17,15 +19,18 @@ import ast
 import time
 from collections.abc import Sequence
 from dataclasses import fields
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from img_core import bench_data as bd
 from img_core.api import generate
+from img_core.bench import noisy
 from img_core.fine.config import FineConfig
 from img_core.fine.stage import fine_mapping
 from img_core.metrics import pm_distance, self_intersections
+from img_core.normalize import fit_normalization
 from img_core.reference import icosphere_reference
 
 
@@ -41,6 +46,10 @@ def _variant(text: str) -> dict[str, object]:
 
 
 def _shape(name: str, data_dir) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    if name.count(":") == 2:
+        base, delta, sigma = name.split(":")
+        s = bd.load_shape(base, data_dir)
+        return noisy(s, float(delta), float(sigma), 0), s.truth_vertices, s.truth_faces
     if name == "noisybox":
         box = bd.load_shape("box", data_dir)
         return bd.load_authors_noisy_box(data_dir), box.truth_vertices, box.truth_faces
@@ -58,6 +67,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--ref-vertices", type=int, default=2562)
     ap.add_argument("--variant", action="append", default=None)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--cache", type=Path, default=None, help="folder of cached R2 meshes")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     variants = args.variant or [""]
@@ -68,11 +78,20 @@ def main(argv: Sequence[str] | None = None) -> int:
           f"{'N_F':>4} {'fine s':>7}")
     for name in args.shapes.split(","):
         points, tv, tf = _shape(name, data_dir)
-        gen = generate(points, ref, ("global", "coarse"), seed=0, device="cpu")
-        norm = gen.normalization
-        r2 = norm.apply(gen.stage("coarse").vertices)
-        pm2 = pm_distance(gen.stage("coarse").vertices, ref.faces, tv, tf).value
-        si2 = self_intersections(gen.stage("coarse").vertices, ref.faces)
+        norm = fit_normalization(points)
+        cached = args.cache / f"r2_{name.replace(':', '_')}_{args.ref_vertices}.npy" \
+            if args.cache else None
+        if cached is not None and cached.is_file():
+            r2_world = np.load(cached)
+        else:
+            gen = generate(points, ref, ("global", "coarse"), seed=0, device="cpu")
+            r2_world = gen.stage("coarse").vertices
+            if cached is not None:
+                cached.parent.mkdir(parents=True, exist_ok=True)
+                np.save(cached, r2_world)
+        r2 = norm.apply(r2_world)
+        pm2 = pm_distance(r2_world, ref.faces, tv, tf).value
+        si2 = self_intersections(r2_world, ref.faces)
         for text in variants:
             cfg = FineConfig(**_variant(text))
             pms, sis, secs, nfs = [], [], [], []

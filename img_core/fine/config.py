@@ -44,19 +44,39 @@ class FineConfig:
     beta_3: float = 5.0
     """Scale of the local mesh (unit-radius local frame) entering the MLP; the authors' clean box
     used 5, their noisy box 1; 5 measured best on the rabbit, box and noisy box."""
-    alpha: float = 0.5
-    """Weight of the reference-mesh (polynomial surface) term of loss L3 in the first pass."""
+    alpha: float = 10.0
+    """Weight of the vertex (surface) term of loss L3 in the first pass; the paper: 0.5. The
+    sample term's Sinkhorn pairs are off by up to a point spacing along the surface, and at 0.5
+    the networks learn that tangential scatter (bunny from R2 at 0.348 mm: 0.389 mm at 0.5,
+    0.293 mm at 10, with local targets and no second pass)."""
+    surface_targets: str = "local"
+    """Targets of the alpha term: "polynomial" (the paper: Sinkhorn matches among random samples
+    of the polynomial surface fitted to Phi_j) or "local" (each vertex of R2 moved along the
+    normal onto a quadric fitted to its ``surface_k`` nearest points: no tangential pull)."""
+    surface_k: int = 12
+    """Points of each vertex's quadric (``surface_targets="local"``)."""
+    surface_robust: int = 2
+    """Tukey-reweighted refits of each quadric (0: plain least squares). Bunny, R2 projected
+    straight onto the quadrics: 0.268 mm plain, 0.255 mm with 2 refits."""
+    max_noise: float = 0.25
+    """Fine mapping returns R2 when the cloud's noise (``surface.surface_noise``) exceeds this
+    many point spacings; inf: always run. The quadric targets follow noise: on Max Planck with
+    the paper's noise 40 % / 3 mm (0.40 spacings) R3 was 0.416 mm against R2's 0.345 mm, and a
+    check against the noisy cloud itself cannot see it. Clean benchmark shapes: 0.00-0.12."""
     vertex_rows: float = 2.0
     """The alpha term uses at most this many vertices per local-cloud point (random subset)."""
-    epochs: int = 60
-    """Training epochs of the first pass (alpha as above)."""
-    epochs_second: int = 30
-    """Training epochs of the second pass (fused targets, alpha = 0)."""
+    epochs: int = 150
+    """Training epochs of the first pass (alpha as above). Bunny from one R2 (0.348 mm): 0.284 mm
+    after 100 (34 s), 0.274 mm after 150 (44 s)."""
+    epochs_second: int = 0
+    """Training epochs of the second pass (fused targets, alpha = 0); the paper has one, but it
+    drops the surface term and undid the first pass (bunny: 0.350 mm with 30 epochs against
+    0.298 mm without)."""
     keep_point_weight: float = 1.0
     """Weight of a point itself in its fused pass-2 target (outputs weigh w^F <= 1; 0: paper)."""
     lr: float = 1e-3
     """Adam learning rate (at the start of each pass)."""
-    lr_final: float = 0.0
+    lr_final: float = 1e-4
     """Learning rate at the end of each pass (cosine decay); 0 or less: constant ``lr``."""
     residual: bool = True
     """MLPs learn the displacement from the local mesh, not the position (faster, no fold-over)."""
@@ -85,6 +105,9 @@ class FineConfig:
     def __post_init__(self) -> None:
         if self.tau_e is not None and not self.tau_e > 0:
             raise InputError(f"fine tau_e must be positive or None, got {self.tau_e}")
+        if self.surface_targets not in ("polynomial", "local"):
+            raise InputError("fine surface_targets must be 'polynomial' or 'local', "
+                             f"got {self.surface_targets!r}")
         if self.frame not in ("pca", "world"):
             raise InputError(f"fine frame must be 'pca' or 'world', got {self.frame!r}")
         if self.n1 < 1 or self.max_split < 2 or not 1 <= self.order <= 8:
@@ -97,6 +120,8 @@ class FineConfig:
             raise InputError(f"fine max_strain must be positive (inf: off), got {self.max_strain}")
         if not 0 <= self.holdout < 1:
             raise InputError(f"fine holdout must be in [0, 1), got {self.holdout}")
+        if self.surface_k < 3 or self.surface_robust < 0 or not self.max_noise >= 0:
+            raise InputError("fine surface_k must be >= 3, surface_robust >= 0, max_noise >= 0")
         if not self.residual_gain > 0:
             raise InputError(f"fine residual_gain must be positive, got {self.residual_gain}")
         if self.beta_3 <= 0 or self.lr <= 0 or self.alpha < 0 or self.vertex_rows <= 0:

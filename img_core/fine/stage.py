@@ -5,14 +5,23 @@ Phi_j, scaled to unit radius):
 
 * S_j: Lloyd samples on F_j, as many as Phi_j has points, Sinkhorn-matched to Phi_j;
 * V_j: F_j's vertices (a random subset of at most ``vertex_rows`` x |Phi_j| of them on fine
-  reference meshes), Sinkhorn-matched to as many samples S^p_j of Phi_j's polynomial surface;
+  reference meshes) with surface targets s^p: by default each vertex's projection onto a quadric
+  fitted to its nearest cloud points (``surface_targets="local"``); in the paper's form
+  (``"polynomial"``), Sinkhorn matches among samples of Phi_j's polynomial surface;
 * pass 1 trains f_j(beta_3 s) ~ p and f_j(beta_3 v) ~ s^p (loss L3, weight alpha on the second);
-* pass 2 retrains on fused targets (each point: weighted mean of the pass-1 outputs of every
-  local mesh holding it, plus the point itself) with alpha = 0;
+* pass 2 (off by default) retrains on fused targets (each point: weighted mean of the pass-1
+  outputs of every local mesh holding it, plus the point itself) with alpha = 0;
 * R3: every vertex is the weighted mean of f_j(beta_3 v) over its top-k local meshes.
 
-Correspondences stay fixed. Departures from the paper, each an option of ``FineConfig``, all
-measured (see the report in ``bench_fine``): an MLP predicts the displacement from its input
+Why the defaults leave the paper here (bunny, from one R2 at PM 0.348 mm, 2,562 vertices): a
+local mesh's polynomial surface is fitted to all of Phi_j, which spans far more than a block and
+is no height field at the default tau_e; projecting R2's vertices onto those surfaces gave
+0.62-1.2 mm. The sample pairs S_j -> Phi_j are off by up to a point spacing along the surface,
+and networks trained mostly on them (alpha 0.5) scatter the vertices (0.39-0.43 mm). Per-vertex
+quadric targets weighted 10x, one pass of 100 steps: 0.293 mm.
+
+Correspondences stay fixed. Other departures from the paper, each an option of ``FineConfig``,
+all measured (see the report in ``bench_fine``): an MLP predicts the displacement from its input
 (``residual``, last layer zero so training starts at R2); a share of each local mesh's pairs is
 held out and a mesh whose network does not bring them closer to the cloud keeps R2
 (``holdout``); R3 - R2 may not change any edge by more than its length (``max_strain``), and the
@@ -31,12 +40,17 @@ import numpy as np
 import torch
 
 from img_core.errors import InputError
-from img_core.fine.blocks import default_tau_e, divide_into_blocks, local_planes
+from img_core.fine.blocks import default_tau_e, divide_into_blocks, local_planes, point_spacing
 from img_core.fine.config import FineConfig
 from img_core.fine.fusion import fuse_top_k
 from img_core.fine.local_meshes import LocalMeshes, build_local_meshes, local_faces
 from img_core.fine.safeguard import limit_strain, untangle
-from img_core.fine.surface import fit_surface, sample_surface
+from img_core.fine.surface import (
+    fit_surface,
+    project_to_local_quadrics,
+    sample_surface,
+    surface_noise,
+)
 from img_core.metrics import pm_distance_to_points
 from img_core.mlp import BatchedMLP, FixedTargets, pad_sets, train_fixed
 from img_core.reference import ReferenceMesh
@@ -79,6 +93,10 @@ class FineResult:
     """Local meshes left at R2 because their held-out pairs did not get closer to the cloud."""
     kept_r2: bool = False
     """R3 was no closer to the cloud than R2, so R2 was returned (``keep_better``)."""
+    noise: float = 0.0
+    """The cloud's noise in point spacings (``surface.surface_noise``)."""
+    skipped: bool = False
+    """The noise exceeded ``FineConfig.max_noise``: nothing was trained, R3 = R2."""
 
     @property
     def loss(self) -> float:
@@ -115,6 +133,9 @@ def _prepare(points: np.ndarray, lm: LocalMeshes, r2: np.ndarray, faces: np.ndar
              rng: np.random.Generator) -> list[_Local]:
     """Local frames, Lloyd samples, surface samples and their fixed Sinkhorn matches."""
     frames, samples, clouds, verts, train, surfs = [], [], [], [], [], []
+    local_targets = (project_to_local_quadrics(points, r2, cfg.surface_k,
+                                                       robust=cfg.surface_robust)
+                     if cfg.surface_targets == "local" else None)
     for j in range(lm.count):
         p = points[lm.points(j)]
         v = r2[lm.vertices(j)]
@@ -126,7 +147,6 @@ def _prepare(points: np.ndarray, lm: LocalMeshes, r2: np.ndarray, faces: np.ndar
             s = lloyd_samples(vl, lf, len(pl), rng)
         else:  # a scattered leftover set: jittered copies of its vertices
             s = vl[rng.integers(0, len(vl), len(pl))] + rng.normal(0, 1e-3, (len(pl), 3))
-        fit = fit_surface(pl, cfg.order, cfg.frame)
         frames.append((centre, scale))
         samples.append(s)
         clouds.append(pl)
@@ -134,9 +154,16 @@ def _prepare(points: np.ndarray, lm: LocalMeshes, r2: np.ndarray, faces: np.ndar
         n_train = min(len(vl), int(np.ceil(cfg.vertex_rows * len(pl))))
         sel = np.sort(rng.choice(len(vl), n_train, replace=False))
         train.append(vl[sel])
-        surfs.append(sample_surface(fit, pl, n_train, rng))
-    idx = _match_grouped(samples + train, clouds + surfs, sinkhorn)
+        if local_targets is not None:
+            surfs.append((local_targets[lm.vertices(j)[sel]] - centre) * scale)
+        else:
+            surfs.append(sample_surface(fit_surface(pl, cfg.order, cfg.frame), pl, n_train, rng))
     n = lm.count
+    if local_targets is not None:  # each vertex has its own target: no matching
+        idx = _match_grouped(samples, clouds, sinkhorn)
+        idx += [np.arange(len(t)) for t in train]
+    else:
+        idx = _match_grouped(samples + train, clouds + surfs, sinkhorn)
     out = []
     for j in range(n):
         m = len(samples[j])
@@ -245,6 +272,13 @@ def fine_mapping(
     rng = np.random.default_rng(int(torch.randint(0, 2**62, (1,), generator=gen)))
     dev = torch.device(device)
     t0 = time.perf_counter()
+    noise = surface_noise(p) / max(point_spacing(p), 1e-300)
+    if noise > cfg.max_noise:
+        log.info("fine: cloud noise %.3f point spacings > max_noise %.3f; keeping R2",
+                 noise, cfg.max_noise)
+        return FineResult(r2.copy(), 0.0, 0, 0, np.zeros((0, 2), np.int64), 0.0, 0.0,
+                          {"divide": time.perf_counter() - t0, "prepare": 0.0, "train": 0.0,
+                           "fuse": 0.0}, r2.copy(), 0, 0, True, noise, True)
     tau = default_tau_e(p, cfg)
     blocks = divide_into_blocks(p, tau, cfg)
     lm = build_local_meshes(p, blocks, reference.directions, reference.faces, r2, cfg)
@@ -280,19 +314,23 @@ def fine_mapping(
             first[j] = out
         models.append(model)
 
-    fused = _fused_point_targets(p, lm, locs, first, cfg.keep_point_weight)
+    second = cfg.epochs_second > 0
+    fused = _fused_point_targets(p, lm, locs, first, cfg.keep_point_weight) if second else p
     normals = local_planes(p)[1] if cfg.holdout > 0 else None
     rejected = 0
-    loss2 = np.zeros(lm.count)
+    loss2 = loss1.copy()
     final: list[np.ndarray] = [None] * lm.count  # type: ignore[list-item]
     for g, model in zip(groups, models):
         sub = [locs[j] for j in g]
-        targets = [(fused[lm.points(j)][locs[j].sample_point] - locs[j].centre) * locs[j].scale
-                   for j in g]
-        data = _batch(sub, targets, 0.0, cfg.beta_3, gain, dev)
-        loss2[g] = unit * train_fixed(model, data, cfg.epochs_second, cfg.lr, tick,
-                                      "fine", cfg.lr_final).cpu().numpy()
-        for j, out in zip(g, _outputs(model, sub, cfg.beta_3, gain, dev)):
+        outs = [first[j] for j in g]
+        if second:
+            targets = [(fused[lm.points(j)][locs[j].sample_point] - locs[j].centre)
+                       * locs[j].scale for j in g]
+            data = _batch(sub, targets, 0.0, cfg.beta_3, gain, dev)
+            loss2[g] = unit * train_fixed(model, data, cfg.epochs_second, cfg.lr, tick,
+                                          "fine", cfg.lr_final).cpu().numpy()
+            outs = _outputs(model, sub, cfg.beta_3, gain, dev)
+        for j, out in zip(g, outs):
             final[j] = out[1]
             if normals is not None and not _improves(p, normals, lm, j, locs[j], out[0]):
                 final[j] = r2[lm.vertices(j)]
@@ -316,7 +354,7 @@ def fine_mapping(
     return FineResult(r3, tau, blocks.count, lm.count, sizes, float(loss1.mean()),
                       float(loss2.mean()),
                       {"divide": t1 - t0, "prepare": t2 - t1, "train": t3 - t2, "fuse": t4 - t3},
-                      fused_r3, reverted, rejected, kept_r2)
+                      fused_r3, reverted, rejected, kept_r2, noise)
 
 
 def _closer(points: np.ndarray, r3: np.ndarray, faces: np.ndarray, r2_distance: float) -> bool:

@@ -144,3 +144,59 @@ def sample_surface(fit: SurfaceFit, points: np.ndarray, n: int,
     margin = 0.5 * (hi_w - lo_w) + 1e-12
     w = np.clip(w, lo_w - margin, hi_w + margin)
     return fit.to_world(np.column_stack([uv, w]))
+
+
+def project_to_local_quadrics(points: np.ndarray, queries: np.ndarray, k: int = 12,
+                              order: int = 2, robust: int = 0) -> np.ndarray:
+    """``queries: (n, 3)`` moved onto height surfaces fitted to their k nearest ``points``.
+
+    Per query: the k nearest points' principal frame (height along the least-variance axis), a
+    least-squares polynomial of ``order`` in (u, v) over them, and the query moved along the
+    height axis to it at its own (u, v). ``robust`` > 0 refits that many times with Tukey
+    biweights of the residuals (scale: 1.4826 x their median absolute value, c = 4.685), so
+    outlying points stop pulling the surface. All queries are solved together (batched normal
+    equations), so this is fast for tens of thousands of queries. Returns (n, 3) world.
+    """
+    p = np.asarray(points, np.float64)
+    q = np.asarray(queries, np.float64)
+    k = min(k, len(p))
+    order = order_for(k, order)
+    if order == 0:
+        return q.copy()
+    from scipy.spatial import cKDTree
+
+    _, nn = cKDTree(p).query(q, k=k)
+    nb = p[nn]  # (n, k, 3)
+    origin = nb.mean(axis=1)
+    _, _, vt = np.linalg.svd(nb - origin[:, None], full_matrices=False)  # rows u, v, w
+    local = np.einsum("nkj,nij->nki", nb - origin[:, None], vt)
+    ql = np.einsum("nj,nij->ni", q - origin, vt)
+    scale = np.abs(local[..., :2]).max(axis=(1, 2)) + 1e-12
+    e = _exponents(order)
+    mono = lambda uv: (uv[..., None, 0] ** e[:, 0]) * (uv[..., None, 1] ** e[:, 1])  # noqa: E731
+    a = mono(local[..., :2] / scale[:, None, None])  # (n, k, c)
+    w = np.ones(a.shape[:2])
+    for it in range(robust + 1):
+        ata = np.einsum("nkc,nk,nkd->ncd", a, w, a)
+        ata += (1e-9 * np.trace(ata, axis1=1, axis2=2) + 1e-300)[:, None, None] * np.eye(
+            a.shape[2])
+        rhs = np.einsum("nkc,nk,nk->nc", a, w, local[..., 2])
+        coeffs = np.linalg.solve(ata, rhs[..., None])[..., 0]
+        if it < robust:
+            r = local[..., 2] - np.einsum("nkc,nc->nk", a, coeffs)
+            s = 4.685 * 1.4826 * np.median(np.abs(r), axis=1, keepdims=True) + 1e-12
+            w = np.clip(1.0 - (r / s) ** 2, 0.0, None) ** 2
+    h = np.einsum("nc,nc->n", mono(ql[:, :2] / scale[:, None]), coeffs)
+    ql[:, 2] = h
+    return origin + np.einsum("ni,nij->nj", ql, vt)
+
+
+def surface_noise(points: np.ndarray, k: int = 16) -> float:
+    """Robust std (1.4826 x the median) of each point's distance to a quadric fitted to its k
+    nearest neighbours (itself included): zero on smooth surfaces sampled densely, where
+    distances to local planes would count curvature as noise; it tracks the noise otherwise."""
+    p = np.asarray(points, np.float64)
+    if len(p) < 7:
+        return 0.0
+    return float(1.4826 * np.median(np.linalg.norm(
+        project_to_local_quadrics(p, p, min(k, len(p))) - p, axis=1)))

@@ -18,7 +18,9 @@ from img_core.fine.surface import (
     fitting_error,
     n_coefficients,
     order_for,
+    project_to_local_quadrics,
     sample_surface,
+    surface_noise,
 )
 
 
@@ -62,6 +64,44 @@ def test_surface_samples_lie_on_the_fit_within_the_footprint():
     assert s.shape == (150, 3)
     assert np.abs(np.linalg.norm(s, axis=1) - 1).max() < 5e-3
     assert np.arccos(s[:, 2].min()) < 0.65
+
+
+def test_local_quadric_projection_puts_offset_points_on_a_sphere():
+    """Queries 3 % off a densely sampled unit sphere land on it (a quadric fits a sphere's
+    neighbourhood to second order) and move along the normal, not sideways."""
+    rng = np.random.default_rng(5)
+    d = rng.normal(size=(4000, 3))
+    cloud = d / np.linalg.norm(d, axis=1, keepdims=True)
+    u = rng.normal(size=(300, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    queries = u * rng.choice([0.97, 1.03], size=(300, 1))
+    out = project_to_local_quadrics(cloud, queries, k=12)
+    assert out.shape == queries.shape
+    assert np.abs(np.linalg.norm(out, axis=1) - 1).mean() < 2e-3
+    assert np.abs(np.linalg.norm(out, axis=1) - 1).max() < 1e-2
+    assert np.degrees(np.arccos(np.clip(np.sum(out / np.linalg.norm(out, axis=1, keepdims=True)
+                                                * u, axis=1), -1, 1))).max() < 0.5
+    flat = _plane(500, rng, tilt=True)
+    lifted = flat[:50] + 0.05 * np.cross(flat[1] - flat[0], flat[2] - flat[0])
+    on = project_to_local_quadrics(flat, lifted, k=12)
+    assert fitting_error(np.vstack([flat, on]), 1, "pca") < 1e-9
+
+
+def test_surface_noise_ignores_curvature_and_sees_noise():
+    """A dense sphere and a plane read (almost) zero, although the sphere's points lie well off
+    their neighbourhoods' planes; 40 % of the points moved by U[-0.05, 0.05] (1.5 spacings, as
+    the paper's 40 % / 3 mm on the bunny) read as noise."""
+    rng = np.random.default_rng(6)
+    d = rng.normal(size=(3000, 3))
+    sphere = d / np.linalg.norm(d, axis=1, keepdims=True)
+    spacing = point_spacing(sphere)
+    assert surface_noise(sphere) < 0.02 * spacing
+    assert estimate_noise(sphere) > 5 * surface_noise(sphere)
+    assert surface_noise(_plane(2000, rng, tilt=True)) < 1e-9
+    noisy = sphere.copy()
+    moved = rng.choice(len(noisy), 1200, replace=False)
+    noisy[moved] += rng.uniform(-0.05, 0.05, (1200, 3))
+    assert surface_noise(noisy) > 0.25 * point_spacing(noisy)
 
 
 @pytest.mark.parametrize("frame", ["pca", "world"])

@@ -56,3 +56,25 @@ def test_bad_strain_inputs_raise():
         limit_strain(v, v, f, 0.0)
     with pytest.raises(InputError, match="two \\(V, 3\\) arrays"):
         limit_strain(v, v[:-1], f, 0.5)
+
+
+def test_candidate_pairs_of_changed_faces_match_brute_force_with_stretched_triangles():
+    """The local broad phase of untangling finds every box-overlapping, non-adjacent pair of the
+    queried faces, also those with a few huge triangles (one stretched vertex)."""
+    from img_core.fine.safeguard import _pairs_of
+
+    rng = np.random.default_rng(3)
+    v, f = geodesic_icosphere(10)
+    v = v + rng.normal(0, 0.01, v.shape)
+    v[[5, 77]] *= 4.0  # two spikes: their triangles' boxes span much of the mesh
+    tri = v[f]
+    queried = np.sort(rng.choice(len(f), 60, replace=False))
+    got = _pairs_of(queried, tri, f)
+    lo, hi = tri.min(axis=1), tri.max(axis=1)
+    want = set()
+    for i in queried:
+        overlap = np.all((lo[i] <= hi) & (lo <= hi[i]), axis=1)
+        shares = (f[i][None, :, None] == f[:, None, :]).any(axis=(1, 2))
+        for j in np.flatnonzero(overlap & ~shares):
+            want.add((min(i, j), max(i, j)))
+    assert set(map(tuple, got.tolist())) == want

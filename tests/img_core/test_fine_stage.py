@@ -67,7 +67,7 @@ def test_untrained_residual_networks_leave_r2_in_place(case):
 
 def test_fine_mapping_brings_r2_closer_to_the_surface(case):
     ref, points, r2, tv, tf = case
-    cfg = FineConfig(epochs=30, epochs_second=10, max_rows_per_chunk=3000)
+    cfg = FineConfig(epochs=30, max_rows_per_chunk=3000)
     res = fine_mapping(points, ref, r2, cfg, generator=torch.Generator().manual_seed(1))
     assert res.vertices.shape == r2.shape and np.isfinite(res.vertices).all()
     before = pm_distance(r2, ref.faces, tv, tf).value
@@ -76,6 +76,19 @@ def test_fine_mapping_brings_r2_closer_to_the_surface(case):
     assert self_intersections(res.vertices, ref.faces) <= self_intersections(r2, ref.faces)
     assert set(res.seconds) == {"divide", "prepare", "train", "fuse"}
     assert not res.kept_r2
+
+
+def test_paper_polynomial_targets_and_second_pass_still_run(case):
+    """The paper's form (polynomial-surface targets, alpha 0.5, a second pass) as an option."""
+    ref, points, r2, tv, tf = case
+    cfg = FineConfig(surface_targets="polynomial", alpha=0.5, epochs=30, epochs_second=10,
+                     keep_better=False, max_rows_per_chunk=3000)
+    res = fine_mapping(points, ref, r2, cfg, generator=torch.Generator().manual_seed(1))
+    assert np.isfinite(res.vertices).all() and res.loss_second != res.loss_first
+    assert pm_distance(res.vertices, ref.faces, tv, tf).value < pm_distance(
+        r2, ref.faces, tv, tf).value
+    with pytest.raises(InputError, match="surface_targets"):
+        FineConfig(surface_targets="plane")
 
 
 def test_fine_mapping_keeps_an_r2_it_cannot_improve(case):
@@ -92,6 +105,21 @@ def test_fine_mapping_keeps_an_r2_it_cannot_improve(case):
     assert not shaken.kept_r2
     assert pm_distance(shaken.vertices, ref.faces, tv, tf).value > pm_distance(
         exact, ref.faces, tv, tf).value
+
+
+def test_a_noisy_cloud_returns_r2_untrained(case):
+    """Half the points moved by U[-0.05, 0.05] (about 1.5 point spacings): the quadric targets
+    would follow the noise, so nothing is trained and R2 comes back as it was."""
+    ref, points, r2, _, _ = case
+    rng = np.random.default_rng(4)
+    noisy = points.copy()
+    moved = rng.choice(len(points), len(points) // 2, replace=False)
+    noisy[moved] += rng.uniform(-0.05, 0.05, (len(moved), 3))
+    res = fine_mapping(noisy, ref, r2, FineConfig(epochs=30))
+    assert res.skipped and res.noise > FineConfig().max_noise
+    assert np.array_equal(res.vertices, r2) and res.n_local == 0
+    clean = fine_mapping(points, ref, r2, FineConfig(epochs=0))
+    assert not clean.skipped and clean.noise < FineConfig().max_noise
 
 
 def test_bad_inputs_raise(case):
