@@ -131,11 +131,12 @@ def _check(points: np.ndarray, reference: ReferenceMesh, r2: np.ndarray) -> None
 def _prepare(points: np.ndarray, lm: LocalMeshes, r2: np.ndarray, faces: np.ndarray,
              cfg: FineConfig, sinkhorn: SinkhornConfig | None,
              rng: np.random.Generator) -> list[_Local]:
-    """Local frames, Lloyd samples, surface samples and their fixed Sinkhorn matches."""
+    """Local frames, Lloyd samples, the vertices' surface targets and the fixed matches."""
     frames, samples, clouds, verts, train, surfs = [], [], [], [], [], []
-    local_targets = (project_to_local_quadrics(points, r2, cfg.surface_k,
-                                                       robust=cfg.surface_robust)
-                     if cfg.surface_targets == "local" else None)
+    local_targets = None
+    if cfg.surface_targets == "local":
+        local_targets = project_to_local_quadrics(points, r2, cfg.surface_k,
+                                                  robust=cfg.surface_robust)
     for j in range(lm.count):
         p = points[lm.points(j)]
         v = r2[lm.vertices(j)]
