@@ -127,24 +127,35 @@ def is_isomorphic(
     return bool(np.array_equal(_canonical_faces(faces), _canonical_faces(reference_faces)))
 
 
-def overlapping_boxes(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+def overlapping_boxes(lo: np.ndarray, hi: np.ndarray,
+                      queries: np.ndarray | None = None) -> np.ndarray:
     """(P, 2) pairs i < j of axis-aligned boxes (F, 3) that overlap.
 
     Overlapping boxes have centres closer than the sum of their half-diagonals: a ball query
     with twice the typical half-diagonal finds the pairs of ordinary boxes, and each of the few
     large boxes (above the 99th percentile) queries its own radius, so one stretched triangle
-    does not blow up the query for all.
+    does not blow up the query for all. With ``queries`` (Q,) only the pairs that hold one of
+    those boxes are returned (each queried box looks up its own radius plus the typical one,
+    and is paired with every large box directly).
     """
     centre, radius = 0.5 * (lo + hi), 0.5 * np.linalg.norm(hi - lo, axis=1)
     cut = float(np.quantile(radius, 0.99))
     tree = cKDTree(centre)
-    pairs = [tree.query_pairs(2.0 * cut, output_type="ndarray")]
     big = np.flatnonzero(radius > cut)
-    for i in big:  # large box against ordinary ones (their radius is <= cut)
-        near = np.asarray(tree.query_ball_point(centre[i], radius[i] + cut), np.int64)
-        pairs.append(np.column_stack([np.full(len(near), i), near]))
-    bi, bj = np.triu_indices(len(big), 1)  # large against large, directly
-    pairs.append(np.column_stack([big[bi], big[bj]]))
+    if queries is None:
+        pairs = [tree.query_pairs(2.0 * cut, output_type="ndarray")]
+        for i in big:  # large box against ordinary ones (their radius is <= cut)
+            near = np.asarray(tree.query_ball_point(centre[i], radius[i] + cut), np.int64)
+            pairs.append(np.column_stack([np.full(len(near), i), near]))
+        bi, bj = np.triu_indices(len(big), 1)  # large against large, directly
+        pairs.append(np.column_stack([big[bi], big[bj]]))
+    else:
+        q = np.asarray(queries, np.int64)
+        near = tree.query_ball_point(centre[q], radius[q] + cut)
+        rows = np.repeat(q, [len(n) for n in near])
+        cols = np.concatenate([np.asarray(n, np.int64) for n in near]) if len(q) else rows
+        pairs = [np.column_stack([rows, cols]),
+                 np.column_stack([np.repeat(q, len(big)), np.tile(big, len(q))])]
     pairs = np.concatenate(pairs).astype(np.int64)
     pairs = np.unique(np.sort(pairs[pairs[:, 0] != pairs[:, 1]], axis=1), axis=0)
     i, j = pairs[:, 0], pairs[:, 1]
@@ -191,8 +202,8 @@ def self_intersections(vertices: np.ndarray, faces: np.ndarray) -> int:
 
     Pairs that share a vertex (or an edge) are skipped: they touch by construction, and a
     fold-over between neighbours shows up as crossings with the triangles around them.
-    Coplanar overlaps are not detected. Broad phase: bounding-sphere ball query and box
-    overlap; narrow phase: vectorised segment-triangle tests of the six edges.
+    Coplanar overlaps are not detected. Broad phase: :func:`overlapping_boxes` on the triangles'
+    bounding boxes; narrow phase: vectorised segment-triangle tests of the six edges.
 
     Args:
         vertices: (V, 3), faces: (F, 3) int.

@@ -82,23 +82,8 @@ def intersecting_pairs(vertices: np.ndarray, faces: np.ndarray,
 
 def _pairs_of(faces_idx: np.ndarray, tri: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Candidate pairs (P, 2), i < j, between the triangles ``faces_idx`` and all others."""
-    from scipy.spatial import cKDTree
-
-    lo, hi = tri.min(axis=1), tri.max(axis=1)
-    centre, radius = 0.5 * (lo + hi), 0.5 * np.linalg.norm(hi - lo, axis=1)
-    # As in metrics.overlapping_boxes: ordinary boxes (radius <= the 99th percentile) are found
-    # by a ball query of that radius; the few large ones are paired with every queried box.
-    cut = float(np.quantile(radius, 0.99))
-    near = cKDTree(centre).query_ball_point(centre[faces_idx], radius[faces_idx] + cut)
-    rows = np.repeat(faces_idx, [len(n) for n in near])
-    cols = np.concatenate([np.asarray(n, np.int64) for n in near]) if len(near) else rows
-    big = np.flatnonzero(radius > cut)
-    rows = np.concatenate([rows, np.repeat(faces_idx, len(big))])
-    cols = np.concatenate([cols, np.tile(big, len(faces_idx))])
-    pairs = np.unique(np.sort(np.column_stack([rows, cols]), axis=1), axis=0)
-    pairs = pairs[pairs[:, 0] != pairs[:, 1]]
-    i, j = pairs[:, 0], pairs[:, 1]
-    return _not_adjacent(pairs[np.all((lo[i] <= hi[j]) & (lo[j] <= hi[i]), axis=1)], faces)
+    pairs = overlapping_boxes(tri.min(axis=1), tri.max(axis=1), faces_idx)
+    return _not_adjacent(pairs, faces)
 
 
 def untangle(base: np.ndarray, moved: np.ndarray, faces: np.ndarray,

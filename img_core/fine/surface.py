@@ -36,9 +36,9 @@ def _exponents(order: int) -> np.ndarray:
 
 
 def design_matrix(uv: np.ndarray, order: int) -> np.ndarray:
-    """Monomials of ``uv: (N, 2)`` up to ``order``: (N, n_coefficients(order))."""
+    """Monomials of ``uv: (..., 2)`` up to ``order``: (..., n_coefficients(order))."""
     e = _exponents(order)
-    return uv[:, None, 0] ** e[None, :, 0] * uv[:, None, 1] ** e[None, :, 1]
+    return uv[..., None, 0] ** e[:, 0] * uv[..., None, 1] ** e[:, 1]
 
 
 @dataclass(frozen=True)
@@ -172,9 +172,7 @@ def project_to_local_quadrics(points: np.ndarray, queries: np.ndarray, k: int = 
     local = np.einsum("nkj,nij->nki", nb - origin[:, None], vt)
     ql = np.einsum("nj,nij->ni", q - origin, vt)
     scale = np.abs(local[..., :2]).max(axis=(1, 2)) + 1e-12
-    e = _exponents(order)
-    mono = lambda uv: (uv[..., None, 0] ** e[:, 0]) * (uv[..., None, 1] ** e[:, 1])  # noqa: E731
-    a = mono(local[..., :2] / scale[:, None, None])  # (n, k, c)
+    a = design_matrix(local[..., :2] / scale[:, None, None], order)  # (n, k, c)
     w = np.ones(a.shape[:2])
     for it in range(robust + 1):
         ata = np.einsum("nkc,nk,nkd->ncd", a, w, a)
@@ -186,7 +184,7 @@ def project_to_local_quadrics(points: np.ndarray, queries: np.ndarray, k: int = 
             r = local[..., 2] - np.einsum("nkc,nc->nk", a, coeffs)
             s = 4.685 * 1.4826 * np.median(np.abs(r), axis=1, keepdims=True) + 1e-12
             w = np.clip(1.0 - (r / s) ** 2, 0.0, None) ** 2
-    h = np.einsum("nc,nc->n", mono(ql[:, :2] / scale[:, None]), coeffs)
+    h = np.einsum("nc,nc->n", design_matrix(ql[:, :2] / scale[:, None], order), coeffs)
     ql[:, 2] = h
     return origin + np.einsum("ni,nij->nj", ql, vt)
 
