@@ -140,6 +140,7 @@ def generate(
                     "untangled_vertices": f.untangled, "rejected_local_meshes": f.rejected,
                     "loss_first_pass": f.loss_first, "kept_coarse": f.kept_r2,
                     "noise_spacings": f.noise, "skipped_noisy": f.skipped,
+                    "outliers_left_out": f.outliers,
                 },
             )
         )

@@ -132,10 +132,14 @@ def _cond(delta: float, sigma: float) -> str:
     return f"noise {delta:g}% {sigma:g}mm"
 
 
-HEAD1 = ("Shape", "Stage", "PM (mm)", "paper", "mesh→truth", "truth→mesh", "seconds", "self-int.")
+HEAD1 = ("Shape", "Stage", "PM (mm)", "paper", "mesh→truth", "truth→mesh", "seconds", "self-int.",
+         "input→truth")
 NOTES1 = (
     "paper: Table 1 (36,002 vertices, beta and tau_e tuned per object); at 2,562 vertices only "
     "the fine value exists (Table 4).",
+    "input→truth: mean distance of the input points to the ground truth. A mesh that reproduced "
+    "the input's surface exactly would score about this; the authors' box cloud lies on a cube "
+    "moved 0.235 mm from the truth's, and that cube itself has PM 0.12 mm to the truth.",
     "self-int.: intersecting triangle pairs (range over seeds when they differ).",
 )
 NOTES2 = (
@@ -157,6 +161,8 @@ NOTES4 = (
 
 def experiment1(r: Runner, shapes: Sequence[bd.Shape], sizes: Sequence[int]) -> list[bd.Section]:
     out = []
+    floor = {s.name: metrics.point_to_mesh(s.points, s.truth_vertices, s.truth_faces).mean()
+             for s in shapes}
     for n in sizes:
         rows = []
         for s in shapes:
@@ -169,7 +175,7 @@ def experiment1(r: Runner, shapes: Sequence[bd.Shape], sizes: Sequence[int]) -> 
                 stats = [_stat(runs, st, a) for a in ("mesh_to_truth", "truth_to_mesh")]
                 seconds = _stat(runs, st, "seconds", 1)
                 row = (label, st, _stat(runs, st), bd.paper_cell(paper), *stats, seconds)
-                rows.append((*row, _si(runs, st)))
+                rows.append((*row, _si(runs, st), f"{floor[s.name]:.2f}" if i == 0 else ""))
         title = f"Experiment 1: clean simulation data, {n:,} reference vertices"
         out.append(bd.Section(title, HEAD1, tuple(rows), NOTES1))
     return out

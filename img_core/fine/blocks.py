@@ -85,12 +85,16 @@ def estimate_noise(points: np.ndarray, k: int = 16) -> float:
     return float(1.4826 * np.median(np.abs(np.einsum("nj,nj->n", p - centre, normal))))
 
 
-def default_tau_e(points: np.ndarray, config: FineConfig) -> float:
-    """tau_e for ``points``: ``config.tau_e`` if set, else spacings plus a multiple of the noise."""
+def default_tau_e(points: np.ndarray, config: FineConfig, spacing: float | None = None) -> float:
+    """tau_e for ``points``: ``config.tau_e`` if set, else spacings plus a multiple of the noise.
+
+    ``spacing``: ``point_spacing(points)`` when the caller already has it.
+    """
     if config.tau_e is not None:
         return float(config.tau_e)
-    return (config.tau_e_spacings * point_spacing(points)
-            + config.tau_e_noise * estimate_noise(points))
+    if spacing is None:
+        spacing = point_spacing(points)
+    return config.tau_e_spacings * spacing + config.tau_e_noise * estimate_noise(points)
 
 
 def _grid(lo: np.ndarray, hi: np.ndarray, counts: np.ndarray, p: np.ndarray):

@@ -59,10 +59,20 @@ class FineConfig:
     """Tukey-reweighted refits of each quadric (0: plain least squares). Bunny, R2 projected
     straight onto the quadrics: 0.268 mm plain, 0.255 mm with 2 refits."""
     max_noise: float = 0.25
-    """Fine mapping returns R2 when the cloud's noise (``surface.surface_noise``) exceeds this
-    many point spacings; inf: always run. The quadric targets follow noise: on Max Planck with
-    the paper's noise 40 % / 3 mm (0.40 spacings) R3 was 0.416 mm against R2's 0.345 mm, and a
-    check against the noisy cloud itself cannot see it. Clean benchmark shapes: 0.00-0.12."""
+    """Fine mapping trains on all points only when the cloud's noise (``surface.surface_noise``)
+    is at most this many point spacings; above it, on the inliers of ``outlier_factors`` or not
+    at all. inf: always on all points. The quadric targets follow noise: on Max Planck with the
+    paper's noise 40 % / 3 mm (0.40 spacings) R3 on all points was 0.416 mm against R2's
+    0.345 mm, and a check against the noisy cloud itself cannot see it (on its inliers: 0.270 mm).
+    Clean benchmark shapes: 0.00-0.12. Lowered to 0.15, the bunny with noise 20 % / 1 mm (0.16)
+    trains on its inliers and ends at 0.327 mm against 0.300 mm on all points."""
+    outlier_factors: tuple[float, ...] = (2.0, 1.5, 1.0, 0.75, 0.5)
+    """On a cloud noisier than ``max_noise``, fine mapping first drops the points farther from
+    R2 than f robust stds (1.4826 x the median point-to-R2 distance), for each f in turn, and
+    runs on the rest with the first f whose noise is within ``max_noise``; when none is, R2 is
+    returned. Empty: no removal. Inlier noise in spacings at f = 2 / 1 / 0.5 (bench R2 meshes):
+    Max Planck 40 % / 3 mm 0.15 / 0.09 / 0.07, bunny 40 % / 5 mm 0.28 / 0.19 / 0.16, bunny
+    60 % / 5 mm 0.54 / 0.34 / 0.22."""
     vertex_rows: float = 2.0
     """The alpha term uses at most this many vertices per local-cloud point (random subset)."""
     epochs: int = 150
@@ -122,6 +132,8 @@ class FineConfig:
             raise InputError(f"fine holdout must be in [0, 1), got {self.holdout}")
         if self.surface_k < 3 or self.surface_robust < 0 or not self.max_noise >= 0:
             raise InputError("fine surface_k must be >= 3, surface_robust >= 0, max_noise >= 0")
+        if not all(f > 0 for f in self.outlier_factors):
+            raise InputError(f"fine outlier_factors must be positive, got {self.outlier_factors}")
         if not self.residual_gain > 0:
             raise InputError(f"fine residual_gain must be positive, got {self.residual_gain}")
         if self.beta_3 <= 0 or self.lr <= 0 or self.alpha < 0 or self.vertex_rows <= 0:

@@ -26,7 +26,8 @@ all measured (see the report in ``bench_fine``): an MLP predicts the displacemen
 held out and a mesh whose network does not bring them closer to the cloud keeps R2
 (``holdout``); R3 - R2 may not change any edge by more than its length (``max_strain``), and the
 displacement is halved around every self-intersection R2 does not have until none is left
-(``untangle``), so R3 never has more self-intersections than R2.
+(``untangle``), so R3 never has more self-intersections than R2. On a cloud noisier than
+``max_noise`` the stage trains on the points near R2 only (``drop_outliers``), or keeps R2.
 """
 
 from __future__ import annotations
@@ -51,7 +52,7 @@ from img_core.fine.surface import (
     sample_surface,
     surface_noise,
 )
-from img_core.metrics import pm_distance_to_points
+from img_core.metrics import pm_distance_to_points, point_to_mesh
 from img_core.mlp import BatchedMLP, FixedTargets, pad_sets, train_fixed
 from img_core.reference import ReferenceMesh
 from img_core.sampling import lloyd_samples
@@ -97,6 +98,8 @@ class FineResult:
     """The cloud's noise in point spacings (``surface.surface_noise``)."""
     skipped: bool = False
     """The noise exceeded ``FineConfig.max_noise``: nothing was trained, R3 = R2."""
+    outliers: int = 0
+    """Points left out as outliers of a noisy cloud (``FineConfig.outlier_factors``)."""
 
     @property
     def loss(self) -> float:
@@ -273,14 +276,28 @@ def fine_mapping(
     rng = np.random.default_rng(int(torch.randint(0, 2**62, (1,), generator=gen)))
     dev = torch.device(device)
     t0 = time.perf_counter()
-    noise = surface_noise(p) / max(point_spacing(p), 1e-300)
-    if noise > cfg.max_noise:
+    spacing = point_spacing(p)
+    noise = surface_noise(p) / max(spacing, 1e-300)
+    n_outliers = 0
+    for factor in cfg.outlier_factors if noise > cfg.max_noise else ():
+        inliers = drop_outliers(p, r2, reference.faces, factor)
+        if len(inliers) < max(cfg.min_points, 100):
+            break
+        spacing_in = point_spacing(inliers)
+        noise_in = surface_noise(inliers) / max(spacing_in, 1e-300)
+        log.info("fine: cloud noise %.3f spacings; %d of %d points within %g robust stds of "
+                 "R2, noise %.3f", noise, len(inliers), len(p), factor, noise_in)
+        if noise_in <= cfg.max_noise:
+            n_outliers = len(p) - len(inliers)
+            p, spacing = inliers, spacing_in
+            break
+    if n_outliers == 0 and noise > cfg.max_noise:
         log.info("fine: cloud noise %.3f point spacings > max_noise %.3f; keeping R2",
                  noise, cfg.max_noise)
         return FineResult(r2.copy(), 0.0, 0, 0, np.zeros((0, 2), np.int64), 0.0, 0.0,
                           {"divide": time.perf_counter() - t0, "prepare": 0.0, "train": 0.0,
                            "fuse": 0.0}, r2.copy(), 0, 0, True, noise, True)
-    tau = default_tau_e(p, cfg)
+    tau = default_tau_e(p, cfg, spacing)
     blocks = divide_into_blocks(p, tau, cfg)
     lm = build_local_meshes(p, blocks, reference.directions, reference.faces, r2, cfg)
     t1 = time.perf_counter()
@@ -355,7 +372,20 @@ def fine_mapping(
     return FineResult(r3, tau, blocks.count, lm.count, sizes, float(loss1.mean()),
                       float(loss2.mean()),
                       {"divide": t1 - t0, "prepare": t2 - t1, "train": t3 - t2, "fuse": t4 - t3},
-                      fused_r3, reverted, rejected, kept_r2, noise)
+                      fused_r3, reverted, rejected, kept_r2, noise, False, n_outliers)
+
+
+def drop_outliers(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
+                  factor: float) -> np.ndarray:
+    """The points of ``points: (N, 3)`` within ``factor`` robust stds of the mesh (M, 3).
+
+    The std is 1.4826 x the median point-to-triangle distance. R2 already follows the surface
+    to a fraction of the noise, so the points it leaves far away are the noisy ones: on Max
+    Planck with noise 40 % / 3 mm, factor 2 keeps 1,921 of 2,500 points (76 % of them
+    unmoved, against 60 % in the cloud) and their noise falls from 0.40 to 0.14 spacings.
+    """
+    d = point_to_mesh(points, vertices, faces)
+    return points[d < factor * 1.4826 * np.median(d)]
 
 
 def _closer(points: np.ndarray, r3: np.ndarray, faces: np.ndarray, r2_distance: float) -> bool:
