@@ -279,24 +279,16 @@ def fine_mapping(
     spacing = point_spacing(p)
     noise = surface_noise(p) / max(spacing, 1e-300)
     n_outliers = 0
-    for factor in cfg.outlier_factors if noise > cfg.max_noise else ():
-        inliers = drop_outliers(p, r2, reference.faces, factor)
-        if len(inliers) < max(cfg.min_points, 100):
-            break
-        spacing_in = point_spacing(inliers)
-        noise_in = surface_noise(inliers) / max(spacing_in, 1e-300)
-        log.info("fine: cloud noise %.3f spacings; %d of %d points within %g robust stds of "
-                 "R2, noise %.3f", noise, len(inliers), len(p), factor, noise_in)
-        if noise_in <= cfg.max_noise:
-            n_outliers = len(p) - len(inliers)
-            p, spacing = inliers, spacing_in
-            break
-    if n_outliers == 0 and noise > cfg.max_noise:
-        log.info("fine: cloud noise %.3f point spacings > max_noise %.3f; keeping R2",
-                 noise, cfg.max_noise)
-        return FineResult(r2.copy(), 0.0, 0, 0, np.zeros((0, 2), np.int64), 0.0, 0.0,
-                          {"divide": time.perf_counter() - t0, "prepare": 0.0, "train": 0.0,
-                           "fuse": 0.0}, r2.copy(), 0, 0, True, noise, True)
+    if noise > cfg.max_noise:
+        inliers = _clean_share(p, r2, reference.faces, cfg)
+        if inliers is None:
+            log.info("fine: cloud noise %.3f point spacings > max_noise %.3f and no share of "
+                     "it is cleaner; keeping R2", noise, cfg.max_noise)
+            return FineResult(r2.copy(), 0.0, 0, 0, np.zeros((0, 2), np.int64), 0.0, 0.0,
+                              {"divide": time.perf_counter() - t0, "prepare": 0.0,
+                               "train": 0.0, "fuse": 0.0}, r2.copy(), 0, 0, True, noise, True)
+        n_outliers = len(p) - len(inliers)
+        p, spacing = inliers, point_spacing(inliers)
     tau = default_tau_e(p, cfg, spacing)
     blocks = divide_into_blocks(p, tau, cfg)
     lm = build_local_meshes(p, blocks, reference.directions, reference.faces, r2, cfg)
@@ -373,6 +365,21 @@ def fine_mapping(
                       float(loss2.mean()),
                       {"divide": t1 - t0, "prepare": t2 - t1, "train": t3 - t2, "fuse": t4 - t3},
                       fused_r3, reverted, rejected, kept_r2, noise, False, n_outliers)
+
+
+def _clean_share(points: np.ndarray, r2: np.ndarray, faces: np.ndarray,
+                 cfg: FineConfig) -> np.ndarray | None:
+    """The largest inlier set of ``cfg.outlier_factors`` whose noise is within ``max_noise``."""
+    for factor in cfg.outlier_factors:
+        inliers = drop_outliers(points, r2, faces, factor)
+        if len(inliers) < max(cfg.min_points, 100):
+            return None
+        noise = surface_noise(inliers) / max(point_spacing(inliers), 1e-300)
+        log.info("fine: %d of %d points within %g robust stds of R2, noise %.3f spacings",
+                 len(inliers), len(points), factor, noise)
+        if noise <= cfg.max_noise:
+            return inliers
+    return None
 
 
 def drop_outliers(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
