@@ -280,15 +280,15 @@ def fine_mapping(
     noise = surface_noise(p) / max(spacing, 1e-300)
     n_outliers = 0
     if noise > cfg.max_noise:
-        inliers = _clean_share(p, r2, reference.faces, cfg)
-        if inliers is None:
+        share = _clean_share(p, r2, reference.faces, cfg)
+        if share is None:
             log.info("fine: cloud noise %.3f point spacings > max_noise %.3f and no share of "
                      "it is cleaner; keeping R2", noise, cfg.max_noise)
             return FineResult(r2.copy(), 0.0, 0, 0, np.zeros((0, 2), np.int64), 0.0, 0.0,
                               {"divide": time.perf_counter() - t0, "prepare": 0.0,
                                "train": 0.0, "fuse": 0.0}, r2.copy(), 0, 0, True, noise, True)
-        n_outliers = len(p) - len(inliers)
-        p, spacing = inliers, point_spacing(inliers)
+        n_outliers = len(p) - len(share[0])
+        p, spacing = share
     tau = default_tau_e(p, cfg, spacing)
     blocks = divide_into_blocks(p, tau, cfg)
     lm = build_local_meshes(p, blocks, reference.directions, reference.faces, r2, cfg)
@@ -368,18 +368,26 @@ def fine_mapping(
 
 
 def _clean_share(points: np.ndarray, r2: np.ndarray, faces: np.ndarray,
-                 cfg: FineConfig) -> np.ndarray | None:
-    """The largest inlier set of ``cfg.outlier_factors`` whose noise is within ``max_noise``."""
+                 cfg: FineConfig) -> tuple[np.ndarray, float] | None:
+    """The largest inlier set of ``cfg.outlier_factors`` whose noise is within ``max_noise``,
+    with its point spacing; None when there is none."""
+    d = point_to_mesh(points, r2, faces)
     for factor in cfg.outlier_factors:
-        inliers = drop_outliers(points, r2, faces, factor)
+        inliers = points[_within(d, factor)]
         if len(inliers) < max(cfg.min_points, 100):
             return None
-        noise = surface_noise(inliers) / max(point_spacing(inliers), 1e-300)
+        spacing = point_spacing(inliers)
+        noise = surface_noise(inliers) / max(spacing, 1e-300)
         log.info("fine: %d of %d points within %g robust stds of R2, noise %.3f spacings",
                  len(inliers), len(points), factor, noise)
         if noise <= cfg.max_noise:
-            return inliers
+            return inliers, spacing
     return None
+
+
+def _within(distances: np.ndarray, factor: float) -> np.ndarray:
+    """(N,) bool: distances below ``factor`` robust stds (1.4826 x their median)."""
+    return distances < factor * 1.4826 * np.median(distances)
 
 
 def drop_outliers(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
@@ -391,8 +399,7 @@ def drop_outliers(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
     Planck with noise 40 % / 3 mm, factor 2 keeps 1,921 of 2,500 points (76 % of them
     unmoved, against 60 % in the cloud) and their noise falls from 0.40 to 0.14 spacings.
     """
-    d = point_to_mesh(points, vertices, faces)
-    return points[d < factor * 1.4826 * np.median(d)]
+    return points[_within(point_to_mesh(points, vertices, faces), factor)]
 
 
 def _closer(points: np.ndarray, r3: np.ndarray, faces: np.ndarray, r2_distance: float) -> bool:
