@@ -58,6 +58,11 @@ class FineConfig:
     surface_robust: int = 2
     """Tukey-reweighted refits of each quadric (0: plain least squares). Bunny, R2 projected
     straight onto the quadrics: 0.268 mm plain, 0.255 mm with 2 refits."""
+    surface_bandwidth: float | None = 0.7
+    """Gaussian weights of each quadric's points: exp(-(d / h)^2), h this times the vertex's
+    distance to its 6th nearest point (None: uniform). R2 projected onto the quadrics, bunny:
+    0.255 -> 0.199 mm at 2,562 vertices, 0.186 -> 0.114 mm at 36,002 (h factor 1.0: 0.210 and
+    0.136, 0.5: 0.210 and 0.120)."""
     max_noise: float = 0.25
     """Fine mapping trains on all points only when the cloud's noise (``surface.surface_noise``)
     is at most this many point spacings; above it, on the inliers of ``outlier_factors`` or not
@@ -132,6 +137,9 @@ class FineConfig:
             raise InputError(f"fine holdout must be in [0, 1), got {self.holdout}")
         if self.surface_k < 3 or self.surface_robust < 0 or not self.max_noise >= 0:
             raise InputError("fine surface_k must be >= 3, surface_robust >= 0, max_noise >= 0")
+        if self.surface_bandwidth is not None and not self.surface_bandwidth > 0:
+            raise InputError("fine surface_bandwidth must be positive or None, "
+                             f"got {self.surface_bandwidth}")
         if not all(f > 0 for f in self.outlier_factors):
             raise InputError(f"fine outlier_factors must be positive, got {self.outlier_factors}")
         if not self.residual_gain > 0:

@@ -139,7 +139,8 @@ def _prepare(points: np.ndarray, lm: LocalMeshes, r2: np.ndarray, faces: np.ndar
     local_targets = None
     if cfg.surface_targets == "local":
         local_targets = project_to_local_quadrics(points, r2, cfg.surface_k,
-                                                  robust=cfg.surface_robust)
+                                                  robust=cfg.surface_robust,
+                                                  bandwidth=cfg.surface_bandwidth)
     for j in range(lm.count):
         p = points[lm.points(j)]
         v = r2[lm.vertices(j)]

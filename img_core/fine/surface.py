@@ -147,15 +147,20 @@ def sample_surface(fit: SurfaceFit, points: np.ndarray, n: int,
 
 
 def project_to_local_quadrics(points: np.ndarray, queries: np.ndarray, k: int = 12,
-                              order: int = 2, robust: int = 0) -> np.ndarray:
+                              order: int = 2, robust: int = 0,
+                              bandwidth: float | None = None) -> np.ndarray:
     """``queries: (n, 3)`` moved onto height surfaces fitted to their k nearest ``points``.
 
     Per query: the k nearest points' principal frame (height along the least-variance axis), a
     least-squares polynomial of ``order`` in (u, v) over them, and the query moved along the
-    height axis to it at its own (u, v). ``robust`` > 0 refits that many times with Tukey
-    biweights of the residuals (scale: 1.4826 x their median absolute value, c = 4.685), so
-    outlying points stop pulling the surface. All queries are solved together (batched normal
-    equations), so this is fast for tens of thousands of queries. Returns (n, 3) world.
+    height axis to it at its own (u, v). ``bandwidth`` (None: uniform weights) weighs each
+    point by exp(-(d / h)^2), d its distance to the query and h = ``bandwidth`` x the query's
+    distance to its 6th nearest point, in the frame and in the fit (a moving-least-squares
+    surface): the fit then follows the points next to the query instead of averaging its whole
+    neighbourhood. ``robust`` > 0 refits that many times with Tukey biweights of the residuals
+    (scale: 1.4826 x their median absolute value, c = 4.685), so outlying points stop pulling
+    the surface. All queries are solved together (batched normal equations), so this is fast
+    for tens of thousands of queries. Returns (n, 3) world.
     """
     p = np.asarray(points, np.float64)
     q = np.asarray(queries, np.float64)
@@ -165,15 +170,22 @@ def project_to_local_quadrics(points: np.ndarray, queries: np.ndarray, k: int = 
         return q.copy()
     from scipy.spatial import cKDTree
 
-    _, nn = cKDTree(p).query(q, k=k)
+    dist, nn = cKDTree(p).query(q, k=k)
     nb = p[nn]  # (n, k, 3)
-    origin = nb.mean(axis=1)
-    _, _, vt = np.linalg.svd(nb - origin[:, None], full_matrices=False)  # rows u, v, w
-    local = np.einsum("nkj,nij->nki", nb - origin[:, None], vt)
+    if bandwidth is None:
+        w0 = np.ones(nn.shape)
+    else:
+        h = bandwidth * dist[:, [min(5, k - 1)]] + 1e-300
+        w0 = np.exp(-((dist / h) ** 2))
+    origin = np.einsum("nk,nkj->nj", w0, nb) / w0.sum(axis=1, keepdims=True)
+    centred = nb - origin[:, None]
+    cov = np.einsum("nk,nki,nkj->nij", w0, centred, centred)
+    vt = np.linalg.eigh(cov)[1][:, :, ::-1].transpose(0, 2, 1)  # rows u, v, w (least variance)
+    local = np.einsum("nkj,nij->nki", centred, vt)
     ql = np.einsum("nj,nij->ni", q - origin, vt)
     scale = np.abs(local[..., :2]).max(axis=(1, 2)) + 1e-12
     a = design_matrix(local[..., :2] / scale[:, None, None], order)  # (n, k, c)
-    w = np.ones(a.shape[:2])
+    w = w0
     for it in range(robust + 1):
         ata = np.einsum("nkc,nk,nkd->ncd", a, w, a)
         ata += (1e-9 * np.trace(ata, axis1=1, axis2=2) + 1e-300)[:, None, None] * np.eye(
@@ -183,7 +195,7 @@ def project_to_local_quadrics(points: np.ndarray, queries: np.ndarray, k: int = 
         if it < robust:
             r = local[..., 2] - np.einsum("nkc,nc->nk", a, coeffs)
             s = 4.685 * 1.4826 * np.median(np.abs(r), axis=1, keepdims=True) + 1e-12
-            w = np.clip(1.0 - (r / s) ** 2, 0.0, None) ** 2
+            w = w0 * np.clip(1.0 - (r / s) ** 2, 0.0, None) ** 2
     h = np.einsum("nc,nc->n", design_matrix(ql[:, :2] / scale[:, None], order), coeffs)
     ql[:, 2] = h
     return origin + np.einsum("ni,nij->nj", ql, vt)

@@ -87,6 +87,27 @@ def test_local_quadric_projection_puts_offset_points_on_a_sphere():
     assert fitting_error(np.vstack([flat, on]), 1, "pca") < 1e-9
 
 
+def test_weighted_quadrics_follow_a_wavy_surface_closer():
+    """z = 0.05 sin(12x) cos(12y), sampled sparsely for its waves: a quadric over 12 neighbours
+    averages the curvature away, the Gaussian-weighted one follows the points next to the query
+    (the bandwidth's whole purpose), and both land queries 0.05 off the surface back on it."""
+    rng = np.random.default_rng(7)
+
+    def height(xy):
+        return 0.05 * np.sin(12 * xy[:, 0]) * np.cos(12 * xy[:, 1])
+
+    xy = rng.uniform(-1, 1, (1500, 2))
+    cloud = np.column_stack([xy, height(xy)])
+    qxy = rng.uniform(-0.8, 0.8, (400, 2))
+    queries = np.column_stack([qxy, height(qxy) + rng.choice([-0.05, 0.05], 400)])
+    errors = {}
+    for bw in (None, 0.7):
+        out = project_to_local_quadrics(cloud, queries, k=12, bandwidth=bw)
+        errors[bw] = np.abs(out[:, 2] - height(out[:, :2])).mean()
+    assert errors[0.7] < 0.85 * errors[None]
+    assert errors[0.7] < 0.002
+
+
 def test_surface_noise_ignores_curvature_and_sees_noise():
     """A dense sphere and a plane read (almost) zero, although the sphere's points lie well off
     their neighbourhoods' planes; 40 % of the points moved by U[-0.05, 0.05] (1.5 spacings, as
