@@ -6,7 +6,8 @@ Phi_j, scaled to unit radius):
 * S_j: Lloyd samples on F_j, as many as Phi_j has points, Sinkhorn-matched to Phi_j;
 * V_j: F_j's vertices (a random subset of at most ``vertex_rows`` x |Phi_j| of them on fine
   reference meshes) with surface targets s^p: by default each vertex's projection onto a quadric
-  fitted to its nearest cloud points (``surface_targets="local"``); in the paper's form
+  fitted to its nearest cloud points, Gaussian-weighted by their distance to it
+  (``surface_targets="local"``, ``surface_bandwidth``); in the paper's form
   (``"polynomial"``), Sinkhorn matches among samples of Phi_j's polynomial surface;
 * pass 1 trains f_j(beta_3 s) ~ p and f_j(beta_3 v) ~ s^p (loss L3, weight alpha on the second);
 * pass 2 (off by default) retrains on fused targets (each point: weighted mean of the pass-1
