@@ -63,6 +63,18 @@ class FineConfig:
     distance to its 6th nearest point (None: uniform). R2 projected onto the quadrics, bunny:
     0.255 -> 0.199 mm at 2,562 vertices, 0.186 -> 0.114 mm at 36,002 (h factor 1.0: 0.210 and
     0.136, 0.5: 0.210 and 0.120)."""
+    final_projection: bool = True
+    """After fusion, move the vertices of R3 onto their own weighted quadrics (made as the
+    targets are, from R3's positions; see ``final_crease``), then apply the strain limit and
+    untangling as to the networks' output. The networks interpolate most vertices and smooth
+    them. bench_fine from one R2, seed 0, fine PM in mm, off -> on: bunny 0.249 -> 0.230, box
+    0.174 -> 0.168 (at ``final_crease`` 1; ungated: bunny 0.218, Max Planck 0.149 -> 0.120, but
+    box 0.204)."""
+    final_crease: float = 1.0
+    """The final projection moves a vertex by the share 1 - r / (this x the point spacing) of the
+    way (none when negative), r the largest residual of its quadric over its k points: near a
+    crease or corner, which no quadric follows, the networks' output stays. Bunny / box: 0.243 /
+    0.169 mm at 0.4, 0.230 / 0.168 at 1, ungated 0.218 / 0.204."""
     max_noise: float = 0.25
     """Fine mapping trains on all points only when the cloud's noise (``surface.surface_noise``)
     is at most this many point spacings; above it, on the inliers of ``outlier_factors`` or not
@@ -142,6 +154,8 @@ class FineConfig:
                              f"got {self.surface_bandwidth}")
         if not all(f > 0 for f in self.outlier_factors):
             raise InputError(f"fine outlier_factors must be positive, got {self.outlier_factors}")
+        if not self.final_crease > 0:
+            raise InputError(f"fine final_crease must be positive, got {self.final_crease}")
         if not self.residual_gain > 0:
             raise InputError(f"fine residual_gain must be positive, got {self.residual_gain}")
         if self.beta_3 <= 0 or self.lr <= 0 or self.alpha < 0 or self.vertex_rows <= 0:

@@ -351,7 +351,14 @@ def fine_mapping(
 
     fused_r3 = fuse_top_k(lm.vertex_idx, lm.vertex_weight, np.concatenate(final), len(r2),
                           cfg.top_k, fallback=r2)
-    r3 = limit_strain(r2, fused_r3, reference.faces, cfg.max_strain)
+    r3 = fused_r3
+    if cfg.final_projection and cfg.surface_targets == "local":
+        r3 = limit_strain(r2, r3, reference.faces, cfg.max_strain)
+        onto, resid = project_to_local_quadrics(p, r3, cfg.surface_k, robust=cfg.surface_robust,
+                                                bandwidth=cfg.surface_bandwidth, residuals=True)
+        share = np.clip(1.0 - resid / max(cfg.final_crease * spacing, 1e-300), 0.0, 1.0)
+        r3 = r3 + share[:, None] * (onto - r3)
+    r3 = limit_strain(r2, r3, reference.faces, cfg.max_strain)
     reverted = 0
     # keep_better is checked before untangling too: when R3 is no better, skip that work.
     r2_distance = pm_distance_to_points(r2, reference.faces, p) if cfg.keep_better else 0.0

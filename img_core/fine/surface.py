@@ -148,7 +148,8 @@ def sample_surface(fit: SurfaceFit, points: np.ndarray, n: int,
 
 def project_to_local_quadrics(points: np.ndarray, queries: np.ndarray, k: int = 12,
                               order: int = 2, robust: int = 0,
-                              bandwidth: float | None = None) -> np.ndarray:
+                              bandwidth: float | None = None,
+                              residuals: bool = False):
     """``queries: (n, 3)`` moved onto height surfaces fitted to their k nearest ``points``.
 
     Per query: the k nearest points' principal frame (height along the least-variance axis), a
@@ -160,14 +161,16 @@ def project_to_local_quadrics(points: np.ndarray, queries: np.ndarray, k: int = 
     neighbourhood. ``robust`` > 0 refits that many times with Tukey biweights of the residuals
     (scale: 1.4826 x their median absolute value, c = 4.685), so outlying points stop pulling
     the surface. All queries are solved together (batched normal equations), so this is fast
-    for tens of thousands of queries. Returns (n, 3) world.
+    for tens of thousands of queries. Returns (n, 3) world; with ``residuals``, also (n,) the
+    largest height residual of each fit over its k points (a crease or a corner in the
+    neighbourhood, which no quadric follows, shows up there).
     """
     p = np.asarray(points, np.float64)
     q = np.asarray(queries, np.float64)
     k = min(k, len(p))
     order = order_for(k, order)
     if order == 0:
-        return q.copy()
+        return (q.copy(), np.zeros(len(q))) if residuals else q.copy()
     from scipy.spatial import cKDTree
 
     dist, nn = cKDTree(p).query(q, k=k)
@@ -198,7 +201,11 @@ def project_to_local_quadrics(points: np.ndarray, queries: np.ndarray, k: int = 
             w = w0 * np.clip(1.0 - (r / s) ** 2, 0.0, None) ** 2
     h = np.einsum("nc,nc->n", design_matrix(ql[:, :2] / scale[:, None], order), coeffs)
     ql[:, 2] = h
-    return origin + np.einsum("ni,nij->nj", ql, vt)
+    out = origin + np.einsum("ni,nij->nj", ql, vt)
+    if not residuals:
+        return out
+    r = np.abs(local[..., 2] - np.einsum("nkc,nc->nk", a, coeffs))
+    return out, r.max(axis=1)
 
 
 def surface_noise(points: np.ndarray, k: int = 16) -> float:

@@ -59,7 +59,8 @@ def test_holdout_verdict_looks_along_the_normals_only():
 
 def test_untrained_residual_networks_leave_r2_in_place(case):
     ref, points, r2, _, _ = case
-    res = fine_mapping(points, ref, r2, FineConfig(epochs=0, epochs_second=0),
+    res = fine_mapping(points, ref, r2, FineConfig(epochs=0, epochs_second=0,
+                                                   final_projection=False),
                        generator=torch.Generator().manual_seed(0))
     assert np.allclose(res.vertices, r2, atol=1e-9)
     assert res.n_local >= 2 and res.local_sizes.shape == (res.n_local, 2)
@@ -93,11 +94,13 @@ def test_paper_polynomial_targets_and_second_pass_still_run(case):
 
 def test_fine_mapping_keeps_an_r2_it_cannot_improve(case):
     """R2 exactly on the sampled ellipsoid: a few steps at a high learning rate only shake it,
-    so R2 comes back unchanged; without the check the shaken mesh is returned."""
+    so R2 comes back unchanged; without the check the shaken mesh is returned. (The final
+    projection is off: it would put the shaken vertices back on the surface.)"""
     ref, points, _, tv, tf = case
     u = ref.directions
     exact = u / np.sqrt(((u / AXES) ** 2).sum(axis=1))[:, None]
-    cfg = FineConfig(epochs=3, epochs_second=0, lr=1e-2, max_strain=np.inf, untangle=False)
+    cfg = FineConfig(epochs=3, epochs_second=0, lr=1e-2, max_strain=np.inf, untangle=False,
+                     final_projection=False)
     kept = fine_mapping(points, ref, exact, cfg, generator=torch.Generator().manual_seed(2))
     assert kept.kept_r2 and np.array_equal(kept.vertices, exact)
     shaken = fine_mapping(points, ref, exact, replace(cfg, keep_better=False),
@@ -156,6 +159,20 @@ def test_a_noisy_cloud_is_refined_from_its_inliers(case):
     assert 0.5 * moved.sum() < res.outliers < moved.sum() + 0.05 * len(points)
     assert pm_distance(res.vertices, ref.faces, tv, tf).value < pm_distance(
         r2, ref.faces, tv, tf).value
+
+
+def test_final_projection_moves_untrained_r3_onto_the_cloud(case):
+    """With no training R3 = R2 (an 8 % bump off the ellipsoid); the final projection alone puts
+    it back on the ellipsoid, without self-intersections R2 lacks."""
+    ref, points, r2, tv, tf = case
+    cfg = FineConfig(epochs=0, max_rows_per_chunk=3000)
+    off = fine_mapping(points, ref, r2, replace(cfg, final_projection=False))
+    assert off.kept_r2 and np.array_equal(off.vertices, r2)
+    on = fine_mapping(points, ref, r2, cfg)
+    before = pm_distance(r2, ref.faces, tv, tf).value
+    assert not on.kept_r2
+    assert pm_distance(on.vertices, ref.faces, tv, tf).value < 0.3 * before
+    assert self_intersections(on.vertices, ref.faces) <= self_intersections(r2, ref.faces)
 
 
 def test_bad_inputs_raise(case):
