@@ -75,6 +75,11 @@ class FineConfig:
     way (none when negative), r the largest residual of its quadric over its k points: near a
     crease or corner, which no quadric follows, the networks' output stays. Bunny / box: 0.243 /
     0.169 mm at 0.4, 0.230 / 0.168 at 1, ungated 0.218 / 0.204."""
+    final_max_noise: float = 0.15
+    """The final projection runs only when the points trained on (a noisy cloud's inliers) read
+    at most this much noise, in point spacings: on the noisy boxes (0.19) it followed the noise
+    (one seed, 40 % / 3 mm: 0.379 -> 0.396 mm against coarse 0.390; the authors' noised box
+    0.340 -> 0.350)."""
     max_noise: float = 0.25
     """Fine mapping trains on all points only when the cloud's noise (``surface.surface_noise``)
     is at most this many point spacings; above it, on the inliers of ``outlier_factors`` or not
@@ -154,6 +159,8 @@ class FineConfig:
                              f"got {self.surface_bandwidth}")
         if not all(f > 0 for f in self.outlier_factors):
             raise InputError(f"fine outlier_factors must be positive, got {self.outlier_factors}")
+        if not self.final_max_noise >= 0:
+            raise InputError(f"fine final_max_noise must be >= 0, got {self.final_max_noise}")
         if not self.final_crease > 0:
             raise InputError(f"fine final_crease must be positive, got {self.final_crease}")
         if not self.residual_gain > 0:
