@@ -66,10 +66,10 @@ class FineConfig:
     final_projection: bool = True
     """After fusion, move the vertices of R3 onto their own weighted quadrics (made as the
     targets are, from R3's positions; see ``final_crease``), then apply the strain limit and
-    untangling as to the networks' output. The networks interpolate most vertices and smooth
-    them. bench_fine from one R2, seed 0, fine PM in mm, off -> on: bunny 0.249 -> 0.230, box
-    0.174 -> 0.168 (at ``final_crease`` 1; ungated: bunny 0.218, Max Planck 0.149 -> 0.120, but
-    box 0.204)."""
+    untangling as to the networks' output (with ``surface_targets="local"`` only). The networks
+    interpolate most vertices and smooth them. bench_fine from one R2, seed 0, fine PM in mm,
+    off -> on: bunny 0.249 -> 0.230, box 0.174 -> 0.168 (at ``final_crease`` 1; ungated: bunny
+    0.218, Max Planck 0.149 -> 0.120, but box 0.204)."""
     final_crease: float = 1.0
     """The final projection moves a vertex by the share 1 - r / (this x the point spacing) of the
     way (none when negative), r the largest residual of its quadric over its k points: near a

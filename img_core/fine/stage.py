@@ -139,9 +139,7 @@ def _prepare(points: np.ndarray, lm: LocalMeshes, r2: np.ndarray, faces: np.ndar
     frames, samples, clouds, verts, train, surfs = [], [], [], [], [], []
     local_targets = None
     if cfg.surface_targets == "local":
-        local_targets = project_to_local_quadrics(points, r2, cfg.surface_k,
-                                                  robust=cfg.surface_robust,
-                                                  bandwidth=cfg.surface_bandwidth)
+        local_targets = _quadrics(points, r2, cfg)
     for j in range(lm.count):
         p = points[lm.points(j)]
         v = r2[lm.vertices(j)]
@@ -179,6 +177,13 @@ def _prepare(points: np.ndarray, lm: LocalMeshes, r2: np.ndarray, faces: np.ndar
         out.append(_Local(frames[j][0], frames[j][1], verts[j], train[j], samples[j], idx[j],
                           held, surfs[j][idx[n + j]]))
     return out
+
+
+def _quadrics(points: np.ndarray, queries: np.ndarray, cfg: FineConfig, residuals: bool = False):
+    """``queries`` projected onto their weighted local quadrics with ``cfg``'s settings: the
+    vertex targets and the final projection use the same surfaces."""
+    return project_to_local_quadrics(points, queries, cfg.surface_k, robust=cfg.surface_robust,
+                                     bandwidth=cfg.surface_bandwidth, residuals=residuals)
 
 
 def _match_grouped(xs: list[np.ndarray], ys: list[np.ndarray],
@@ -356,8 +361,7 @@ def fine_mapping(
     if (cfg.final_projection and cfg.surface_targets == "local"
             and trained_noise <= cfg.final_max_noise):
         r3 = limit_strain(r2, r3, reference.faces, cfg.max_strain)
-        onto, resid = project_to_local_quadrics(p, r3, cfg.surface_k, robust=cfg.surface_robust,
-                                                bandwidth=cfg.surface_bandwidth, residuals=True)
+        onto, resid = _quadrics(p, r3, cfg, residuals=True)
         share = np.clip(1.0 - resid / max(cfg.final_crease * spacing, 1e-300), 0.0, 1.0)
         r3 = r3 + share[:, None] * (onto - r3)
     r3 = limit_strain(r2, r3, reference.faces, cfg.max_strain)

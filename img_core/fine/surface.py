@@ -149,7 +149,8 @@ def sample_surface(fit: SurfaceFit, points: np.ndarray, n: int,
 def project_to_local_quadrics(points: np.ndarray, queries: np.ndarray, k: int = 12,
                               order: int = 2, robust: int = 0,
                               bandwidth: float | None = None,
-                              residuals: bool = False):
+                              residuals: bool = False
+                              ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """``queries: (n, 3)`` moved onto height surfaces fitted to their k nearest ``points``.
 
     Per query: the k nearest points' principal frame (height along the least-variance axis), a
