@@ -1,6 +1,7 @@
 """iMG benchmark: the paper's Experiments 1-4 on its data, tables beside the paper's numbers.
 
     python -m img_core.bench [--experiments 1,2,3,4] [--ref-vertices 2562,36002] [--seeds 5]
+        [--first-seed 0] [--json runs.json] [--load earlier.json ...]
         [--shapes rabbit,maxplanck,box] [--quick] [--markdown] [--out docs/benchmark.md]
         [--data DIR] [--device auto] [--sinkhorn | --all]
 
@@ -10,12 +11,15 @@ configuration: unlike the paper, nothing is tuned per object. The protocol (size
 reduction, noise, which box ground truth) is documented in :mod:`img_core.bench_data`.
 
 Cost: every (shape, condition, reference size) is S full iMG runs. Experiment 2 alone is 9 noise
-cells x 3 shapes per reference size; use --ref-vertices 2562 and fewer seeds on a CPU.
+cells x 3 shapes per reference size; use --ref-vertices 2562 and fewer seeds on a CPU. Long runs
+can be split: ``--first-seed 3 --seeds 2 --json b.json`` adds seeds 3-4 to an earlier ``a.json``,
+and ``--load a.json b.json`` prints the merged tables without running anything it already has.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 from collections.abc import Sequence
@@ -28,7 +32,7 @@ from img_core import bench_data as bd
 from img_core import metrics
 from img_core.api import generate, resolve_device
 from img_core.config import STAGES, ImgConfig, scaled_epochs
-from img_core.errors import ImgError
+from img_core.errors import ImgError, InputError
 from img_core.reference import ReferenceMesh, icosphere_reference
 
 log = logging.getLogger("img_core.bench")
@@ -60,7 +64,9 @@ class Runner:
     seeds: int
     device: str
     self_intersections: bool = True
+    first_seed: int = 0
     cache: dict[tuple[str, str, int], Runs] = field(default_factory=dict, init=False)
+    seed_ids: dict[tuple[str, str, int], list[int]] = field(default_factory=dict, init=False)
     _refs: dict[int, ReferenceMesh] = field(default_factory=dict, init=False, repr=False)
 
     def reference(self, n: int) -> ReferenceMesh:
@@ -76,7 +82,8 @@ class Runner:
 
         ref = self.reference(n)
         runs = []
-        for seed in range(self.seeds):
+        seeds = list(range(self.first_seed, self.first_seed + self.seeds))
+        for seed in seeds:
             log.info("%s %s V=%d seed %d: %d points", shape.name, condition, n, seed, len(points))
             gen = generate(points, ref, STAGES, self.config, seed, self.device, _progress)
             per_stage = {}
@@ -102,7 +109,36 @@ class Runner:
                 )
             runs.append(per_stage)
         self.cache[key] = runs
+        self.seed_ids[key] = seeds
         return runs
+
+    def load(self, records: Sequence[dict]) -> None:
+        """Take earlier runs (``--json`` records) as done: their cases are not run again. Records
+        of one case merge by seed (a seed seen twice keeps its first record); a case loaded
+        before is replaced."""
+        merged: dict[tuple[str, str, int], dict[int, dict[str, StageMetrics]]] = {}
+        for rec in records:
+            key = (rec["shape"], rec["condition"], int(rec["ref_vertices"]))
+            stages = {st: StageMetrics(**m) for st, m in rec["stages"].items()}
+            merged.setdefault(key, {}).setdefault(int(rec["seed"]), stages)
+        for key, by_seed in merged.items():
+            order = sorted(by_seed)
+            self.cache[key] = [by_seed[i] for i in order]
+            self.seed_ids[key] = order
+
+    def records(self) -> list[dict]:
+        """Every run as a JSON-ready record (what ``load`` reads back)."""
+        return [
+            {
+                "shape": k[0],
+                "condition": k[1],
+                "ref_vertices": k[2],
+                "seed": seed,
+                "stages": {st: asdict(m) for st, m in run.items()},
+            }
+            for k, rs in self.cache.items()
+            for seed, run in zip(self.seed_ids[k], rs, strict=True)
+        ]
 
 
 def _progress(task: str, done: int, total: int) -> None:
@@ -301,6 +337,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ref-vertices", default="2562,36002", help="reference sizes (10 n^2 + 2)")
     p.add_argument("--seeds", type=int, default=5, help="iMG runs per case (seeds 0..S-1)")
     p.add_argument(
+        "--first-seed", type=int, default=0, help="start the seeds here (seeds F..F+S-1)"
+    )
+    p.add_argument(
+        "--load",
+        type=Path,
+        nargs="+",
+        default=(),
+        help="--json files of earlier runs: their cases are taken as done and merge by seed, "
+        "so split runs (e.g. --first-seed 0 and 3) print as one table",
+    )
+    p.add_argument(
         "--shapes",
         default=None,
         help="comma list of rabbit,maxplanck,box,ellipsoid,roundbox (default: the "
@@ -374,7 +421,8 @@ def _main(args: argparse.Namespace) -> int:
         )
     device = str(resolve_device(args.device))
     config = scaled_epochs(ImgConfig(), scale)
-    runner = Runner(config, seeds, device, not args.no_self_intersections)
+    runner = Runner(config, seeds, device, not args.no_self_intersections, args.first_seed)
+    runner.load([rec for path in args.load for rec in _read_records(path)])
 
     sections: list[bd.Section] = []
     if 1 in exps:
@@ -393,7 +441,7 @@ def _main(args: argparse.Namespace) -> int:
     info = bd.machine_info(device)
     info.update(
         {
-            "seeds": str(seeds),
+            "seeds": _seed_summary(runner),
             "epoch scale": f"{scale:g}",
             "input points": f"{args.points} per shape (farthest-point subset of the truth's "
             "vertices); box and scan: the authors' clouds",
@@ -408,21 +456,39 @@ def _main(args: argparse.Namespace) -> int:
     if args.json:
         from img_core.io import write_json
 
-        write_json(
-            args.json,
-            [
-                {
-                    "shape": k[0],
-                    "condition": k[1],
-                    "ref_vertices": k[2],
-                    "seed": i,
-                    "stages": {st: asdict(m) for st, m in run.items()},
-                }
-                for k, rs in runner.cache.items()
-                for i, run in enumerate(rs)
-            ],
-        )
+        write_json(args.json, runner.records())
     return 0
+
+
+def _span(ids: list[int]) -> str:
+    """[0, 1, 2] -> "0-2"; [0, 2] -> "0,2"."""
+    if ids == list(range(ids[0], ids[-1] + 1)):
+        return f"{ids[0]}-{ids[-1]}" if len(ids) > 1 else str(ids[0])
+    return ",".join(map(str, ids))
+
+
+def _seed_summary(runner: Runner) -> str:
+    """The seeds behind the tables: the commonest span first, e.g. "0-4 (2 cases: 0-2)"."""
+    counts: dict[str, int] = {}
+    for ids in runner.seed_ids.values():
+        counts[_span(ids)] = counts.get(_span(ids), 0) + 1
+    if not counts:
+        return "none"
+    ranked = sorted(counts, key=lambda k: -counts[k])
+    rest = ", ".join(f"{counts[k]} case{'s' * (counts[k] > 1)}: {k}" for k in ranked[1:])
+    return ranked[0] + (f" ({rest})" if rest else "")
+
+
+def _read_records(path: Path) -> list[dict]:
+    try:
+        records = json.loads(path.read_text())
+        if not isinstance(records, list) or not all(
+            {"shape", "condition", "ref_vertices", "seed", "stages"} <= set(r) for r in records
+        ):
+            raise ValueError("not a list of bench run records")
+        return records
+    except (OSError, ValueError) as exc:
+        raise InputError(f"cannot load bench runs from {path}: {exc}") from exc
 
 
 if __name__ == "__main__":

@@ -1,0 +1,50 @@
+"""The benchmark driver: real (tiny) iMG runs, split by seed, written as JSON and merged back."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from img_core import bench
+from img_core.errors import InputError
+
+TINY = ["--experiments", "1", "--shapes", "ellipsoid", "--ref-vertices", "642", "--points", "300",
+        "--epoch-scale", "0.02", "--no-self-intersections", "--markdown"]
+
+
+def _records(path) -> dict[int, dict]:
+    return {r["seed"]: r for r in json.loads(path.read_text())}
+
+
+def test_split_seeds_merge_into_one_table_without_rerunning(tmp_path, capsys, monkeypatch):
+    a, b, both = tmp_path / "a.json", tmp_path / "b.json", tmp_path / "both.json"
+    assert bench.main([*TINY, "--seeds", "1", "--json", str(a)]) == 0
+    assert bench.main([*TINY, "--seeds", "1", "--first-seed", "1", "--json", str(b)]) == 0
+    first, second = _records(a), _records(b)
+    assert list(first) == [0] and list(second) == [1]
+    # A different seed is a different run, not a relabelled copy.
+    assert first[0]["stages"]["fine"]["pm"] != second[1]["stages"]["fine"]["pm"]
+    capsys.readouterr()
+
+    def no_runs(*_args, **_kwargs):
+        raise AssertionError("a loaded case was run again")
+
+    monkeypatch.setattr(bench, "generate", no_runs)
+    assert bench.main([*TINY, "--seeds", "2", "--load", str(b), str(a), "--json", str(both)]) == 0
+    out = capsys.readouterr().out
+    merged = _records(both)
+    assert sorted(merged) == [0, 1]
+    assert merged[0] == first[0] and merged[1] == second[1]
+    assert "| seeds | 0-1 |" in out
+    fine = [first[0]["stages"]["fine"]["pm"], second[1]["stages"]["fine"]["pm"]]
+    mean = sum(fine) / 2
+    assert f"{mean:.2f} ± " in out  # the table shows the mean over both files' seeds
+
+
+def test_load_rejects_files_that_are_not_bench_runs(tmp_path):
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"shape": "box"}')
+    with pytest.raises(InputError, match="cannot load bench runs"):
+        bench._read_records(bad)
+    assert bench.main([*TINY, "--load", str(tmp_path / "missing.json")]) == 1
