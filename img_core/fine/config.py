@@ -68,18 +68,24 @@ class FineConfig:
     targets are, from R3's positions; see ``final_crease``), then apply the strain limit and
     untangling as to the networks' output (with ``surface_targets="local"`` only). The networks
     interpolate most vertices and smooth them. bench_fine from one R2, seed 0, fine PM in mm,
-    off -> on: bunny 0.249 -> 0.230, box 0.174 -> 0.168 (at ``final_crease`` 1; ungated: bunny
-    0.218, Max Planck 0.149 -> 0.120, but box 0.204)."""
-    final_crease: float = 1.0
+    off -> on: bunny 0.249 -> 0.230, box 0.174 -> 0.168 at ``final_crease`` 1 (0.148 at 5)."""
+    final_crease: float = 5.0
     """The final projection moves a vertex by the share 1 - r / (this x the point spacing) of the
     way (none when negative), r the largest residual of its quadric over its k points: near a
-    crease or corner, which no quadric follows, the networks' output stays. Bunny / box: 0.243 /
-    0.169 mm at 0.4, 0.230 / 0.168 at 1, ungated 0.218 / 0.204."""
+    crease or corner, which no quadric follows, the networks' output stays. bench_fine from one
+    R2 (seed 0), fine PM in mm, rabbit / Max Planck / box at 2,562 vertices, then rabbit / box at
+    36,002: 0.4: 0.243 / - / 0.169; 1: 0.230 / 0.133 / 0.168, 0.167 / 0.163; 2: 0.218 / 0.127 /
+    0.157; 3: 0.216 / 0.123 / 0.152, 0.139 / 0.142; 5: - / 0.121 / 0.148, - / 0.138; 8: box
+    0.162, 0.150; ungated: 0.218 / 0.120 / 0.204, 0.136 / 0.203. The iPhone scan: 1.532 at 1,
+    1.523 at 5."""
     final_max_noise: float = 0.15
-    """The final projection runs only when the points trained on (a noisy cloud's inliers) read
-    at most this much noise, in point spacings: on the noisy boxes (0.19) it followed the noise
-    (one seed, 40 % / 3 mm: 0.379 -> 0.396 mm against coarse 0.390; the authors' noised box
-    0.340 -> 0.350)."""
+    """The final projection runs only on clouds that read at most this much noise, in point
+    spacings (``surface.surface_noise`` of the whole cloud): the clean benchmark shapes read
+    0.00-0.12. On the noisy boxes (0.19) it followed the noise (one seed, 40 % / 3 mm: 0.379 ->
+    0.396 mm against coarse 0.390; the authors' noised box 0.340 -> 0.350). The inliers of a
+    noisy cloud do not qualify even when they read less: the outliers left among them pull the
+    quadrics (an ellipsoid with 40 % of its points moved, inliers at 0.07 spacings: PM x1000
+    1.97 without the projection, 2.54 at ``final_crease`` 1, 3.25 at 5; R2 3.18)."""
     max_noise: float = 0.25
     """Fine mapping trains on all points only when the cloud's noise (``surface.surface_noise``)
     is at most this many point spacings; above it, on the inliers of ``outlier_factors`` or not

@@ -286,7 +286,6 @@ def fine_mapping(
     spacing = point_spacing(p)
     noise = surface_noise(p) / max(spacing, 1e-300)
     n_outliers = 0
-    trained_noise = noise  # of the points trained on: the inliers' on a noisy cloud
     if noise > cfg.max_noise:
         share = _clean_share(p, r2, reference.faces, cfg)
         if share is None:
@@ -296,7 +295,7 @@ def fine_mapping(
                               {"divide": time.perf_counter() - t0, "prepare": 0.0,
                                "train": 0.0, "fuse": 0.0}, r2.copy(), 0, 0, True, noise, True)
         n_outliers = len(p) - len(share[0])
-        p, spacing, trained_noise = share
+        p, spacing = share
     tau = default_tau_e(p, cfg, spacing)
     blocks = divide_into_blocks(p, tau, cfg)
     lm = build_local_meshes(p, blocks, reference.directions, reference.faces, r2, cfg)
@@ -359,7 +358,7 @@ def fine_mapping(
                           cfg.top_k, fallback=r2)
     r3 = fused_r3
     if (cfg.final_projection and cfg.surface_targets == "local"
-            and trained_noise <= cfg.final_max_noise):
+            and noise <= cfg.final_max_noise):
         r3 = limit_strain(r2, r3, reference.faces, cfg.max_strain)
         onto, resid = _quadrics(p, r3, cfg, residuals=True)
         share = np.clip(1.0 - resid / max(cfg.final_crease * spacing, 1e-300), 0.0, 1.0)
@@ -383,9 +382,9 @@ def fine_mapping(
 
 
 def _clean_share(points: np.ndarray, r2: np.ndarray, faces: np.ndarray,
-                 cfg: FineConfig) -> tuple[np.ndarray, float, float] | None:
+                 cfg: FineConfig) -> tuple[np.ndarray, float] | None:
     """The largest inlier set of ``cfg.outlier_factors`` whose noise is within ``max_noise``,
-    with its point spacing and noise (in spacings); None when there is none."""
+    with its point spacing; None when there is none."""
     d = point_to_mesh(points, r2, faces)
     for factor in cfg.outlier_factors:
         inliers = points[_within(d, factor)]
@@ -396,7 +395,7 @@ def _clean_share(points: np.ndarray, r2: np.ndarray, faces: np.ndarray,
         log.info("fine: %d of %d points within %g robust stds of R2, noise %.3f spacings",
                  len(inliers), len(points), factor, noise)
         if noise <= cfg.max_noise:
-            return inliers, spacing, noise
+            return inliers, spacing
     return None
 
 
