@@ -119,7 +119,10 @@ class Runner:
         merged: dict[tuple[str, str, int], dict[int, dict[str, StageMetrics]]] = {}
         for rec in records:
             key = (rec["shape"], rec["condition"], int(rec["ref_vertices"]))
-            stages = {st: StageMetrics(**m) for st, m in rec["stages"].items()}
+            try:
+                stages = {st: StageMetrics(**m) for st, m in rec["stages"].items()}
+            except (TypeError, AttributeError) as exc:
+                raise InputError(f"bad stage metrics in a bench run record: {exc}") from exc
             merged.setdefault(key, {}).setdefault(int(rec["seed"]), stages)
         for key, by_seed in merged.items():
             order = sorted(by_seed)

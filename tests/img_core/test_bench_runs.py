@@ -7,6 +7,7 @@ import json
 import pytest
 
 from img_core import bench
+from img_core.config import ImgConfig
 from img_core.errors import InputError
 
 TINY = ["--experiments", "1", "--shapes", "ellipsoid", "--ref-vertices", "642", "--points", "300",
@@ -48,3 +49,7 @@ def test_load_rejects_files_that_are_not_bench_runs(tmp_path):
     with pytest.raises(InputError, match="cannot load bench runs"):
         bench._read_records(bad)
     assert bench.main([*TINY, "--load", str(tmp_path / "missing.json")]) == 1
+    odd = {"shape": "box", "condition": "clean", "ref_vertices": 642, "seed": 0,
+           "stages": {"fine": {"pm": 1.0}}}
+    with pytest.raises(InputError, match="bad stage metrics"):
+        bench.Runner(ImgConfig(), 1, "cpu").load([odd])
