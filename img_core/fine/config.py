@@ -68,16 +68,17 @@ class FineConfig:
     targets are, from R3's positions; see ``final_crease``), then apply the strain limit and
     untangling as to the networks' output (with ``surface_targets="local"`` only). The networks
     interpolate most vertices and smooth them. bench_fine from one R2, seed 0, fine PM in mm,
-    off -> on: bunny 0.249 -> 0.230, box 0.174 -> 0.168 at ``final_crease`` 1 (0.148 at 5)."""
-    final_crease: float = 5.0
+    off -> on: bunny 0.249 -> 0.230, box 0.174 -> 0.168 at ``final_crease`` 1 (0.152 at 3)."""
+    final_crease: float = 3.0
     """The final projection moves a vertex by the share 1 - r / (this x the point spacing) of the
     way (none when negative), r the largest residual of its quadric over its k points: near a
     crease or corner, which no quadric follows, the networks' output stays. bench_fine from one
     R2 (seed 0), fine PM in mm, rabbit / Max Planck / box at 2,562 vertices, then rabbit / box at
     36,002: 0.4: 0.243 / - / 0.169; 1: 0.230 / 0.133 / 0.168, 0.167 / 0.163; 2: 0.218 / 0.127 /
     0.157; 3: 0.216 / 0.123 / 0.152, 0.139 / 0.142; 5: - / 0.121 / 0.148, - / 0.138; 8: box
-    0.162, 0.150; ungated: 0.218 / 0.120 / 0.204, 0.136 / 0.203. The iPhone scan: 1.532 at 1,
-    1.523 at 5."""
+    0.162, 0.150; ungated: 0.218 / 0.120 / 0.204, 0.136 / 0.203. The iPhone scan at 2,562: 1.532
+    at 1, 1.523 at 5; at 36,002 (R2 1.530, no projection 1.551): 1.543 at 1, 1.534 at 3, 1.668
+    at 5 (its truth -> mesh half rose from 1.70 to 2.03 mm)."""
     final_max_noise: float = 0.15
     """The final projection runs only on clouds that read at most this much noise, in point
     spacings (``surface.surface_noise`` of the whole cloud): the clean benchmark shapes read
