@@ -67,6 +67,9 @@ class Runner:
     first_seed: int = 0
     cache: dict[tuple[str, str, int], Runs] = field(default_factory=dict, init=False)
     seed_ids: dict[tuple[str, str, int], list[int]] = field(default_factory=dict, init=False)
+    used: set[tuple[str, str, int]] = field(default_factory=set, init=False)
+    """The cases the tables asked for (``run``), run or loaded: loaded cases that no table
+    uses do not count in the seeds line."""
     _refs: dict[int, ReferenceMesh] = field(default_factory=dict, init=False, repr=False)
 
     def reference(self, n: int) -> ReferenceMesh:
@@ -77,6 +80,7 @@ class Runner:
     def run(self, shape: bd.Shape, condition: str, points: np.ndarray, n: int) -> Runs:
         """Metrics of every seed on ``points`` (N, 3) mm vs the shape's truth, V = ``n``."""
         key = (shape.name, condition, n)
+        self.used.add(key)
         if key in self.cache:
             return self.cache[key]
 
@@ -473,11 +477,12 @@ def _span(ids: list[int]) -> str:
 def _seed_summary(runner: Runner) -> str:
     """The seeds behind the tables: the commonest span first, e.g. "0-4 (2 cases: 0-2)"."""
     counts: dict[str, int] = {}
-    for ids in runner.seed_ids.values():
-        counts[_span(ids)] = counts.get(_span(ids), 0) + 1
+    for key in runner.used:
+        span = _span(runner.seed_ids[key])
+        counts[span] = counts.get(span, 0) + 1
     if not counts:
         return "none"
-    ranked = sorted(counts, key=lambda k: -counts[k])
+    ranked = sorted(counts, key=lambda k: (-counts[k], k))
     rest = ", ".join(f"{counts[k]} case{'s' * (counts[k] > 1)}: {k}" for k in ranked[1:])
     return ranked[0] + (f" ({rest})" if rest else "")
 

@@ -32,9 +32,13 @@ def test_split_seeds_merge_into_one_table_without_rerunning(tmp_path, capsys, mo
         raise AssertionError("a loaded case was run again")
 
     monkeypatch.setattr(bench, "generate", no_runs)
-    assert bench.main([*TINY, "--seeds", "2", "--load", str(b), str(a), "--json", str(both)]) == 0
+    # A loaded case that no table asks for does not enter the seeds line.
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps([{**first[0], "shape": "box", "seed": 7}]))
+    assert bench.main([*TINY, "--seeds", "2", "--load", str(b), str(a), str(other),
+                       "--json", str(both)]) == 0
     out = capsys.readouterr().out
-    merged = _records(both)
+    merged = {r["seed"]: r for r in json.loads(both.read_text()) if r["shape"] == "ellipsoid"}
     assert sorted(merged) == [0, 1]
     assert merged[0] == first[0] and merged[1] == second[1]
     assert "| seeds | 0-1 |" in out
