@@ -79,10 +79,21 @@ class FineConfig:
     0.162, 0.150; ungated: 0.218 / 0.120 / 0.204, 0.136 / 0.203. The iPhone scan at 2,562: 1.532
     at 1, 1.523 at 5; at 36,002 (R2 1.530, no projection 1.551): 1.543 at 1, 1.534 at 3, 1.668
     at 5 (its truth -> mesh half rose from 1.70 to 2.03 mm)."""
+    final_bandwidth_scale: float = 1.0
+    """The final projection's quadrics use ``surface_bandwidth`` times this (the vertex targets
+    keep ``surface_bandwidth``): wider quadrics average more points, so a few moved points pull
+    them less, at the cost of detail on clean curved surfaces. bench_fine from one R2 (seed 0),
+    fine PM in mm at 1 / 1.5 / 2.5: box with noise 20 % / 3 mm 0.304 / 0.275 / 0.281 (R2 0.253),
+    40 % / 1 mm 0.245 / 0.225 / 0.242 (R2 0.230), 20 % / 5 mm 0.326 / 0.324 / 0.343 (R2 0.293);
+    clean box 0.149 / 0.150 / 0.187, Max Planck 0.115 / 0.120 / 0.130, rabbit 0.197 / 0.205 /
+    0.221. Those boxes read 0.10, 0.07 and 0.14 spacings, under ``final_max_noise``: 80 % of
+    their points lie exactly on planes, so the median-based noise misses the moved 20 %.
+    Without the projection they end at 0.242, 0.224 and 0.275, below R2."""
     final_max_noise: float = 0.15
     """The final projection runs only on clouds that read at most this much noise, in point
     spacings (``surface.surface_noise`` of the whole cloud): the clean benchmark shapes read
-    0.00-0.12. On the noisy boxes (0.19) it followed the noise (one seed, 40 % / 3 mm: 0.379 ->
+    0.00-0.12. Sparse noise reads low (see ``final_bandwidth_scale``). On the noisy boxes
+    (0.19) it followed the noise (one seed, 40 % / 3 mm: 0.379 ->
     0.396 mm against coarse 0.390; the authors' noised box 0.340 -> 0.350). The inliers of a
     noisy cloud do not qualify even when they read less: the outliers left among them pull the
     quadrics (an ellipsoid with 40 % of its points moved, inliers at 0.07 spacings: PM x1000
@@ -168,6 +179,9 @@ class FineConfig:
             raise InputError(f"fine outlier_factors must be positive, got {self.outlier_factors}")
         if not self.final_max_noise >= 0:
             raise InputError(f"fine final_max_noise must be >= 0, got {self.final_max_noise}")
+        if not self.final_bandwidth_scale > 0:
+            raise InputError("fine final_bandwidth_scale must be positive, "
+                             f"got {self.final_bandwidth_scale}")
         if not self.final_crease > 0:
             raise InputError(f"fine final_crease must be positive, got {self.final_crease}")
         if not self.residual_gain > 0:

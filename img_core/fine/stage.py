@@ -179,11 +179,16 @@ def _prepare(points: np.ndarray, lm: LocalMeshes, r2: np.ndarray, faces: np.ndar
     return out
 
 
-def _quadrics(points: np.ndarray, queries: np.ndarray, cfg: FineConfig, residuals: bool = False):
+def _quadrics(points: np.ndarray, queries: np.ndarray, cfg: FineConfig, residuals: bool = False,
+              final: bool = False):
     """``queries`` projected onto their weighted local quadrics with ``cfg``'s settings: the
-    vertex targets and the final projection use the same surfaces."""
+    vertex targets and the final projection (``final``) use the same surfaces, the latter's
+    bandwidth scaled by ``cfg.final_bandwidth_scale``."""
+    h = cfg.surface_bandwidth
+    bandwidth_scale = cfg.final_bandwidth_scale if final else 1.0
     return project_to_local_quadrics(points, queries, cfg.surface_k, robust=cfg.surface_robust,
-                                     bandwidth=cfg.surface_bandwidth, residuals=residuals)
+                                     bandwidth=None if h is None else h * bandwidth_scale,
+                                     residuals=residuals)
 
 
 def _match_grouped(xs: list[np.ndarray], ys: list[np.ndarray],
@@ -360,7 +365,7 @@ def fine_mapping(
     if (cfg.final_projection and cfg.surface_targets == "local"
             and noise <= cfg.final_max_noise):
         r3 = limit_strain(r2, r3, reference.faces, cfg.max_strain)
-        onto, resid = _quadrics(p, r3, cfg, residuals=True)
+        onto, resid = _quadrics(p, r3, cfg, residuals=True, final=True)
         share = np.clip(1.0 - resid / max(cfg.final_crease * spacing, 1e-300), 0.0, 1.0)
         r3 = r3 + share[:, None] * (onto - r3)
     r3 = limit_strain(r2, r3, reference.faces, cfg.max_strain)

@@ -173,6 +173,12 @@ def test_final_projection_moves_untrained_r3_onto_the_cloud(case):
     assert not on.kept_r2
     assert pm_distance(on.vertices, ref.faces, tv, tf).value < 0.3 * before
     assert self_intersections(on.vertices, ref.faces) <= self_intersections(r2, ref.faces)
+    # Wider final quadrics are other surfaces, and on a smooth cloud they still fit it.
+    wide = fine_mapping(points, ref, r2, replace(cfg, final_bandwidth_scale=2.0))
+    assert not np.allclose(wide.vertices, on.vertices)
+    assert pm_distance(wide.vertices, ref.faces, tv, tf).value < 0.3 * before
+    with pytest.raises(InputError, match="final_bandwidth_scale"):
+        FineConfig(final_bandwidth_scale=0.0)
 
 
 def test_bad_inputs_raise(case):
