@@ -73,7 +73,10 @@ def test_ellipsoid_start_gives_an_untwisted_map_near_the_ellipsoid():
 def small():
     ref = icosphere_reference(642)
     points = _bumpy(1200, 4)
-    cfg = GlobalConfig(epochs=80, check_epochs=20)
+    # 160 epochs: short runs end wherever the matching has led them. On the Intel CI machine
+    # seed 7 ended at 0.58 x the ellipsoid start's distance after 80 epochs and 1.09 x after
+    # 120; after 160, seeds 1, 2, 3 and 7 end at 0.12-0.18 x.
+    cfg = GlobalConfig(epochs=160, check_epochs=20)
     runs = [
         global_mapping(points, ref, cfg, SinkhornConfig(), torch.Generator().manual_seed(7), CPU)
         for _ in range(2)
@@ -86,7 +89,7 @@ def test_global_mapping_fits_the_cloud_and_repeats_with_the_seed(small):
     np.testing.assert_array_equal(a.vertices, b.vertices)
     assert a.restarts == 0 and a.normal_agreement > 0.7
     assert a.vertices.shape == ref.vertices.shape
-    assert len(a.losses) == 80 and a.loss < a.losses[0]
+    assert len(a.losses) == 160 and a.loss < a.losses[0]
     start = point_to_mesh(points, principal_ellipsoid(points, ref.vertices), ref.faces).mean()
     fitted = point_to_mesh(points, a.vertices, ref.faces).mean()
     assert fitted < 0.5 * start and fitted < 0.015
