@@ -405,6 +405,9 @@ def _main(args: argparse.Namespace) -> int:
     exps = {1, 2, 3, 4} if args.all else set(_ints(args.experiments))
     sizes = [2562] if args.quick else _ints(args.ref_vertices)
     seeds = 1 if args.quick else args.seeds
+    if seeds < 1 or args.first_seed < 0:
+        raise InputError(f"--seeds must be >= 1 and --first-seed >= 0, got {seeds} and "
+                         f"{args.first_seed}")
     scale = args.epoch_scale if args.epoch_scale is not None else (0.1 if args.quick else 1.0)
     data_dir = args.data or bd.default_data_dir()
     have_data = bd.has_paper_data(data_dir)

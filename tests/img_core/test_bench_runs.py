@@ -53,6 +53,8 @@ def test_load_rejects_files_that_are_not_bench_runs(tmp_path):
     with pytest.raises(InputError, match="cannot load bench runs"):
         bench._read_records(bad)
     assert bench.main([*TINY, "--load", str(tmp_path / "missing.json")]) == 1
+    assert bench.main([*TINY, "--seeds", "0"]) == 1
+    assert bench.main([*TINY, "--first-seed", "-1"]) == 1
     odd = {"shape": "box", "condition": "clean", "ref_vertices": 642, "seed": 0,
            "stages": {"fine": {"pm": 1.0}}}
     with pytest.raises(InputError, match="bad stage metrics"):
