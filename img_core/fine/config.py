@@ -58,6 +58,9 @@ class FineConfig:
     surface_robust: int = 2
     """Tukey-reweighted refits of each quadric (0: plain least squares). Bunny, R2 projected
     straight onto the quadrics: 0.268 mm plain, 0.255 mm with 2 refits."""
+    surface_tukey: float = 4.685
+    """Tukey's c of those refits, in robust stds of the residuals: points farther than c robust
+    stds from the surface get weight 0."""
     surface_bandwidth: float | None = 0.7
     """Gaussian weights of each quadric's points: exp(-(d / h)^2), h this times the vertex's
     distance to its 6th nearest point (None: uniform). R2 projected onto the quadrics, bunny:
@@ -89,6 +92,17 @@ class FineConfig:
     0.221. Those boxes read 0.10, 0.07 and 0.14 spacings, under ``final_max_noise``: 80 % of
     their points lie exactly on planes, so the median-based noise misses the moved 20 %.
     Without the projection they end at 0.242, 0.224 and 0.275, below R2."""
+    final_robust: int = 5
+    """Tukey refits of the final projection's quadrics (``surface_robust`` for the targets)."""
+    final_tukey: float = 2.0
+    """Tukey's c of those refits (``surface_tukey`` for the targets). Tighter than the usual
+    4.685, so the few moved points of sparse noise stop pulling the surface: bench_fine from one
+    R2 (seed 0), fine PM in mm at c 4.685 with 2 refits -> c 2 with 5: box with noise 20 % / 3
+    mm 0.304 -> 0.276 (R2 0.253), 20 % / 5 mm 0.326 -> 0.275 (R2 0.293), 40 % / 1 mm 0.245 ->
+    0.245, 60 % / 1 mm 0.287 -> 0.292; clean box 0.149 -> 0.143, Max Planck 0.115 -> 0.117,
+    rabbit 0.197 -> 0.198, iPhone scan 1.489 -> 1.486; at 36,002 vertices box 0.141 -> 0.133,
+    Max Planck 0.079 -> 0.080, rabbit 0.142 -> 0.140. For the targets the same change cost
+    more (clean box 0.150, 60 % / 1 mm 0.295)."""
     final_max_noise: float = 0.15
     """The final projection runs only on clouds that read at most this much noise, in point
     spacings (``surface.surface_noise`` of the whole cloud): the clean benchmark shapes read
@@ -170,6 +184,11 @@ class FineConfig:
             raise InputError(f"fine max_strain must be positive (inf: off), got {self.max_strain}")
         if not 0 <= self.holdout < 1:
             raise InputError(f"fine holdout must be in [0, 1), got {self.holdout}")
+        if not (self.surface_tukey > 0 and self.final_tukey > 0):
+            raise InputError("fine surface_tukey and final_tukey must be positive, got "
+                             f"{self.surface_tukey} and {self.final_tukey}")
+        if self.final_robust < 0:
+            raise InputError(f"fine final_robust must be >= 0, got {self.final_robust}")
         if self.surface_k < 3 or self.surface_robust < 0 or not self.max_noise >= 0:
             raise InputError("fine surface_k must be >= 3, surface_robust >= 0, max_noise >= 0")
         if self.surface_bandwidth is not None and not self.surface_bandwidth > 0:

@@ -186,9 +186,11 @@ def _quadrics(points: np.ndarray, queries: np.ndarray, cfg: FineConfig, residual
     bandwidth scaled by ``cfg.final_bandwidth_scale``."""
     h = cfg.surface_bandwidth
     bandwidth_scale = cfg.final_bandwidth_scale if final else 1.0
-    return project_to_local_quadrics(points, queries, cfg.surface_k, robust=cfg.surface_robust,
+    robust = cfg.final_robust if final else cfg.surface_robust
+    tukey = cfg.final_tukey if final else cfg.surface_tukey
+    return project_to_local_quadrics(points, queries, cfg.surface_k, robust=robust,
                                      bandwidth=None if h is None else h * bandwidth_scale,
-                                     residuals=residuals)
+                                     residuals=residuals, tukey=tukey)
 
 
 def _match_grouped(xs: list[np.ndarray], ys: list[np.ndarray],

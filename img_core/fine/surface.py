@@ -149,7 +149,7 @@ def sample_surface(fit: SurfaceFit, points: np.ndarray, n: int,
 def project_to_local_quadrics(points: np.ndarray, queries: np.ndarray, k: int = 12,
                               order: int = 2, robust: int = 0,
                               bandwidth: float | None = None,
-                              residuals: bool = False
+                              residuals: bool = False, tukey: float = 4.685
                               ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """``queries: (n, 3)`` moved onto height surfaces fitted to their k nearest ``points``.
 
@@ -160,8 +160,8 @@ def project_to_local_quadrics(points: np.ndarray, queries: np.ndarray, k: int = 
     distance to its 6th nearest point, in the frame and in the fit (a moving-least-squares
     surface): the fit then follows the points next to the query instead of averaging its whole
     neighbourhood. ``robust`` > 0 refits that many times with Tukey biweights of the residuals
-    (scale: 1.4826 x their median absolute value, c = 4.685), so outlying points stop pulling
-    the surface. All queries are solved together (batched normal equations), so this is fast
+    (scale: 1.4826 x their median absolute value, c = ``tukey``), so outlying points stop
+    pulling the surface. All queries are solved together (batched normal equations), so this is fast
     for tens of thousands of queries. Returns (n, 3) world; with ``residuals``, also (n,) the
     largest height residual of each fit over its k points (a crease or a corner in the
     neighbourhood, which no quadric follows, shows up there).
@@ -198,7 +198,7 @@ def project_to_local_quadrics(points: np.ndarray, queries: np.ndarray, k: int = 
         coeffs = np.linalg.solve(ata, rhs[..., None])[..., 0]
         if it < robust:
             r = local[..., 2] - np.einsum("nkc,nc->nk", a, coeffs)
-            s = 4.685 * 1.4826 * np.median(np.abs(r), axis=1, keepdims=True) + 1e-12
+            s = tukey * 1.4826 * np.median(np.abs(r), axis=1, keepdims=True) + 1e-12
             w = w0 * np.clip(1.0 - (r / s) ** 2, 0.0, None) ** 2
     h = np.einsum("nc,nc->n", design_matrix(ql[:, :2] / scale[:, None], order), coeffs)
     ql[:, 2] = h

@@ -187,3 +187,22 @@ def test_bad_inputs_raise():
         divide_into_blocks(np.full((10, 3), np.nan), 1.0)
     with pytest.raises(InputError, match="frame must be"):
         FineConfig(frame="local")
+
+
+def test_tighter_tukey_weights_reject_sparse_outliers():
+    """A plane with 15 % of its points moved 1.5 spacings off it (sparse noise, as the paper's
+    noise on the box's faces): queries 0.3 spacings off land closer to the plane with c = 2 and
+    5 refits (the final projection's default) than with Tukey's usual c = 4.685 and 2 refits,
+    which keeps the moved points in the fit."""
+    rng = np.random.default_rng(1)
+    xy = rng.uniform(-1, 1, (2000, 2))
+    cloud = np.column_stack([xy, np.zeros(2000)])
+    spacing = point_spacing(cloud)
+    moved = rng.random(2000) < 0.15
+    cloud[moved, 2] += rng.choice([-1.5, 1.5], moved.sum()) * spacing
+    queries = np.column_stack([rng.uniform(-0.9, 0.9, (400, 2)),
+                               rng.choice([-0.3, 0.3], 400) * spacing])
+    usual = project_to_local_quadrics(cloud, queries, 12, robust=2, bandwidth=0.7)
+    tight = project_to_local_quadrics(cloud, queries, 12, robust=5, bandwidth=0.7, tukey=2.0)
+    assert np.abs(tight[:, 2]).mean() < 0.8 * np.abs(usual[:, 2]).mean()
+    assert np.abs(tight[:, 2]).mean() < 0.15 * spacing

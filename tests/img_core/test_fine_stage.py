@@ -177,8 +177,16 @@ def test_final_projection_moves_untrained_r3_onto_the_cloud(case):
     wide = fine_mapping(points, ref, r2, replace(cfg, final_bandwidth_scale=2.0))
     assert not np.allclose(wide.vertices, on.vertices)
     assert pm_distance(wide.vertices, ref.faces, tv, tf).value < 0.3 * before
+    # So are the usual Tukey weights (c = 4.685, 2 refits) instead of the final default's.
+    usual = fine_mapping(points, ref, r2, replace(cfg, final_tukey=4.685, final_robust=2))
+    assert not np.allclose(usual.vertices, on.vertices)
+    assert pm_distance(usual.vertices, ref.faces, tv, tf).value < 0.3 * before
     with pytest.raises(InputError, match="final_bandwidth_scale"):
         FineConfig(final_bandwidth_scale=0.0)
+    with pytest.raises(InputError, match="final_tukey"):
+        FineConfig(final_tukey=0.0)
+    with pytest.raises(InputError, match="final_robust"):
+        FineConfig(final_robust=-1)
 
 
 def test_bad_inputs_raise(case):
