@@ -86,7 +86,8 @@ class FineConfig:
     """The final projection's quadrics use ``surface_bandwidth`` times this (the vertex targets
     keep ``surface_bandwidth``): wider quadrics average more points, so a few moved points pull
     them less, at the cost of detail on clean curved surfaces. bench_fine from one R2 (seed 0),
-    fine PM in mm at 1 / 1.5 / 2.5: box with noise 20 % / 3 mm 0.304 / 0.275 / 0.281 (R2 0.253),
+    with the earlier Tukey weights (``final_tukey`` 4.685, 2 refits), fine PM in mm at 1 / 1.5 /
+    2.5: box with noise 20 % / 3 mm 0.304 / 0.275 / 0.281 (R2 0.253),
     40 % / 1 mm 0.245 / 0.225 / 0.242 (R2 0.230), 20 % / 5 mm 0.326 / 0.324 / 0.343 (R2 0.293);
     clean box 0.149 / 0.150 / 0.187, Max Planck 0.115 / 0.120 / 0.130, rabbit 0.197 / 0.205 /
     0.221. Those boxes read 0.10, 0.07 and 0.14 spacings, under ``final_max_noise``: 80 % of
