@@ -109,10 +109,10 @@ class FineConfig:
     spacings (``surface.surface_noise`` of the whole cloud): the clean benchmark shapes read
     0.00-0.12. Sparse noise reads low (see ``final_bandwidth_scale``). On the noisy boxes
     (0.19) it followed the noise (one seed, 40 % / 3 mm: 0.379 -> 0.396 mm against coarse
-    0.390; the authors' noised box 0.340 -> 0.350). The inliers of a
-    noisy cloud do not qualify even when they read less: the outliers left among them pull the
-    quadrics (an ellipsoid with 40 % of its points moved, inliers at 0.07 spacings: PM x1000
-    1.97 without the projection, 2.54 at ``final_crease`` 1, 3.25 at 5; R2 3.18)."""
+    0.390; the authors' noised box 0.340 -> 0.350). The inliers of a noisy cloud do not qualify
+    even when they read less: the outliers left among them pull the quadrics (an ellipsoid with
+    40 % of its points moved, inliers at 0.07 spacings: PM x1000 1.97 without the projection,
+    2.54 at ``final_crease`` 1, 3.25 at 5; R2 3.18)."""
     max_noise: float = 0.25
     """Fine mapping trains on all points only when the cloud's noise (``surface.surface_noise``)
     is at most this many point spacings; above it, on the inliers of ``outlier_factors`` or not

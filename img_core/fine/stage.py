@@ -182,8 +182,9 @@ def _prepare(points: np.ndarray, lm: LocalMeshes, r2: np.ndarray, faces: np.ndar
 def _quadrics(points: np.ndarray, queries: np.ndarray, cfg: FineConfig, residuals: bool = False,
               final: bool = False):
     """``queries`` projected onto their weighted local quadrics with ``cfg``'s settings: the
-    vertex targets and the final projection (``final``) use the same surfaces, the latter's
-    bandwidth scaled by ``cfg.final_bandwidth_scale``."""
+    vertex targets use ``surface_robust`` and ``surface_tukey``; the final projection
+    (``final``) uses ``final_robust``, ``final_tukey`` and the bandwidth scaled by
+    ``final_bandwidth_scale``."""
     h = cfg.surface_bandwidth
     bandwidth_scale = cfg.final_bandwidth_scale if final else 1.0
     robust = cfg.final_robust if final else cfg.surface_robust

@@ -161,8 +161,8 @@ def project_to_local_quadrics(points: np.ndarray, queries: np.ndarray, k: int = 
     surface): the fit then follows the points next to the query instead of averaging its whole
     neighbourhood. ``robust`` > 0 refits that many times with Tukey biweights of the residuals
     (scale: 1.4826 x their median absolute value, c = ``tukey``), so outlying points stop
-    pulling the surface. All queries are solved together (batched normal equations), so this is fast
-    for tens of thousands of queries. Returns (n, 3) world; with ``residuals``, also (n,) the
+    pulling the surface. All queries are solved together (batched normal equations), so this is
+    fast for tens of thousands of queries. Returns (n, 3) world; with ``residuals``, also (n,) the
     largest height residual of each fit over its k points (a crease or a corner in the
     neighbourhood, which no quadric follows, shows up there).
     """

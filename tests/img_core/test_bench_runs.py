@@ -14,8 +14,9 @@ TINY = ["--experiments", "1", "--shapes", "ellipsoid", "--ref-vertices", "642", 
         "--epoch-scale", "0.02", "--no-self-intersections", "--markdown"]
 
 
-def _records(path) -> dict[int, dict]:
-    return {r["seed"]: r for r in json.loads(path.read_text())}
+def _records(path, shape: str | None = None) -> dict[int, dict]:
+    """The runs in a bench JSON file by seed (only ``shape``'s when given)."""
+    return {r["seed"]: r for r in json.loads(path.read_text()) if shape in (None, r["shape"])}
 
 
 def test_split_seeds_merge_into_one_table_without_rerunning(tmp_path, capsys, monkeypatch):
@@ -38,7 +39,7 @@ def test_split_seeds_merge_into_one_table_without_rerunning(tmp_path, capsys, mo
     assert bench.main([*TINY, "--seeds", "2", "--load", str(b), str(a), str(other),
                        "--json", str(both)]) == 0
     out = capsys.readouterr().out
-    merged = {r["seed"]: r for r in json.loads(both.read_text()) if r["shape"] == "ellipsoid"}
+    merged = _records(both, "ellipsoid")
     assert sorted(merged) == [0, 1]
     assert merged[0] == first[0] and merged[1] == second[1]
     assert "| seeds | 0-1 |" in out
