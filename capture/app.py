@@ -30,11 +30,12 @@ def mesh_points(points: np.ndarray, args: argparse.Namespace, progress: Bars):
     import img_core
     from img_core.config import scaled_epochs
 
+    config = dataclasses.replace(img_core.ImgConfig(), precision=args.precision)
     return img_core.generate(
         points,
         reference=_reference(args),
         stages=args.stages.split(","),
-        config=scaled_epochs(img_core.ImgConfig(), args.epochs_scale),
+        config=scaled_epochs(config, args.epochs_scale),
         seed=args.seed,
         device=args.device,
         progress=progress,
@@ -72,7 +73,8 @@ def mesh_report(generation, points: np.ndarray) -> dict[str, object]:
         "stages": stages,
         "final_loss": final["loss"],
         "pm_distance_cloud_to_mesh": final["cloud_to_mesh_mean"],
-        "machine": {"python": platform.python_version(), "platform": platform.platform()},
+        "machine": {"python": platform.python_version(), "platform": platform.platform(),
+                    "device": generation.device, "precision": generation.precision},
     }
 
 

@@ -70,6 +70,13 @@ def build_parser() -> argparse.ArgumentParser:
     mesh.add_argument(
         "--device", choices=("auto", "cpu", "cuda"), default="auto", help="torch device"
     )
+    mesh.add_argument(
+        "--precision",
+        choices=("auto", "float32", "bfloat16"),
+        default="auto",
+        help="arithmetic of the MLPs' hidden layers while training (default auto: bfloat16 on "
+        "a CPU with AMX, about 1.7x faster; float32 otherwise); meshes are evaluated in float32",
+    )
 
     rec = p.add_argument_group("recordings and fusion")
     rec.add_argument("--depth-topic", metavar="TOPIC", help="depth topic when a bag has several")

@@ -23,14 +23,15 @@ import json
 import logging
 import sys
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from img_core import bench_data as bd
 from img_core import metrics
-from img_core.api import generate, resolve_device
+from img_core.api import generate, resolve_device, resolve_precision
 from img_core.config import STAGES, ImgConfig, scaled_epochs
 from img_core.errors import ImgError, InputError
 from img_core.reference import ReferenceMesh, icosphere_reference
@@ -369,6 +370,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--data-seed", type=int, default=0, help="seed of point reduction and noise")
     p.add_argument("--device", default="auto", help="auto, cpu or cuda")
+    p.add_argument("--precision", default="auto", choices=("auto", "float32", "bfloat16"),
+                   help="hidden layers' arithmetic in training (ImgConfig.precision)")
     p.add_argument(
         "--quick",
         action="store_true",
@@ -430,7 +433,7 @@ def _main(args: argparse.Namespace) -> int:
             s.source,
         )
     device = str(resolve_device(args.device))
-    config = scaled_epochs(ImgConfig(), scale)
+    config = scaled_epochs(replace(ImgConfig(), precision=args.precision), scale)
     runner = Runner(config, seeds, device, not args.no_self_intersections, args.first_seed)
     runner.load([rec for path in args.load for rec in _read_records(path)])
 
@@ -453,6 +456,9 @@ def _main(args: argparse.Namespace) -> int:
         {
             "seeds": _seed_summary(runner),
             "epoch scale": f"{scale:g}",
+            "precision": "bfloat16 hidden layers in training"
+            if resolve_precision(config.precision, torch.device(device)) is not None
+            else "float32",
             "input points": f"{args.points} per shape (farthest-point subset of the truth's "
             "vertices); box and scan: the authors' clouds",
             "data": str(data_dir) if have_data else "procedural shapes (data not found)",

@@ -98,8 +98,12 @@ def coarse_mapping(
     rng: np.random.Generator,
     device: torch.device,
     progress: Progress | None = None,
+    hidden_dtype: torch.dtype | None = None,
 ) -> CoarseResult:
-    """Deform each local mesh C_i of R1 (V, 3) onto its local cloud of ``points`` (N, 3)."""
+    """Deform each local mesh C_i of R1 (V, 3) onto its local cloud of ``points`` (N, 3).
+
+    ``hidden_dtype``: see :class:`BatchedMLP` (None: float32 throughout).
+    """
     local = reference.coarse
     nearest, clouds = split_cloud(points, r1, local.members)
     weight_of = []
@@ -146,7 +150,8 @@ def coarse_mapping(
         t, _ = pad_sets([as_t(p.frame.to_local(positions[m])) for p, m in zip(patches, matched)])
         return t - base
 
-    model = BatchedMLP(len(patches), generator=generator, device=device)
+    model = BatchedMLP(len(patches), generator=generator, device=device,
+                       hidden_dtype=hidden_dtype)
     if config.residual:
         model.zero_output()
     train_fixed(

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from img_core.errors import InputError
-from img_core.mlp import BatchedMLP, FixedTargets, Progress, train_fixed
+from img_core.mlp import BatchedMLP, FixedTargets, Progress, adam, train_fixed
 from img_core.reference import ReferenceMesh
 from img_core.sampling import fibonacci_sphere
 from img_core.sinkhorn import SinkhornConfig, SinkhornState, match
@@ -116,11 +116,13 @@ def global_mapping(
     generator: torch.Generator,
     device: torch.device,
     progress: Progress | None = None,
+    hidden_dtype: torch.dtype | None = None,
 ) -> GlobalResult:
     """Fit f1 so that f1(beta_1 * sphere samples) matches ``points`` (N, 3), normalised frame.
 
     Returns R1 = f1(beta_1 * V0). When the normal check fails (mean normal agreement <= 0), the
     network is re-initialised and retrained, at most ``config.max_restarts`` times.
+    ``hidden_dtype``: see :class:`BatchedMLP` (None: float32 throughout).
     """
     if config.init not in ("ellipsoid", "random"):
         raise InputError(f"global init must be 'ellipsoid' or 'random', got {config.init!r}")
@@ -131,7 +133,7 @@ def global_mapping(
     ref_inputs = config.beta * reference.vertices
     restarts = 0
     while True:
-        model = BatchedMLP(1, generator=generator, device=device)
+        model = BatchedMLP(1, generator=generator, device=device, hidden_dtype=hidden_dtype)
         if config.init == "ellipsoid":
             _fit_ellipsoid(model, points, config, device)
         ok, loss, losses, agreement = _train(
@@ -164,7 +166,7 @@ def _train(
     device: torch.device,
     progress: Progress | None,
 ) -> tuple[bool, float, list[float], float]:
-    opt = torch.optim.Adam(model.parameters(), lr=config.lr)
+    opt = adam(model.parameters(), config.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(
         opt, T_max=max(config.epochs, 1), eta_min=config.lr_final
     )

@@ -22,7 +22,14 @@ Progress = Callable[[str, int, int], None]
 
 
 class BatchedMLP(nn.Module):
-    """``n_models`` MLPs with identical widths: forward (B, N, in) -> (B, N, out)."""
+    """``n_models`` MLPs with identical widths: forward (B, N, in) -> (B, N, out).
+
+    ``hidden_dtype`` (e.g. ``torch.bfloat16``) runs the hidden layers' matmuls in that type while
+    autograd records, i.e. in training steps; the parameters, the Adam state and the last layer
+    stay in ``dtype``. Evaluations under ``torch.no_grad()`` run every layer in ``dtype``, so the
+    meshes a stage returns carry no low-precision rounding. When this pays:
+    :func:`img_core.api.resolve_precision`.
+    """
 
     def __init__(
         self,
@@ -31,6 +38,7 @@ class BatchedMLP(nn.Module):
         generator: torch.Generator | None = None,
         device: torch.device | str | None = None,
         dtype: torch.dtype = torch.float32,
+        hidden_dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
         self.n_models = int(n_models)
@@ -46,6 +54,7 @@ class BatchedMLP(nn.Module):
             self.biases.append(
                 nn.Parameter(torch.empty(self.n_models, 1, fan_out, device=device, dtype=dtype))
             )
+        self.hidden_dtype = hidden_dtype
         self.reset(generator=generator)
 
     @torch.no_grad()
@@ -78,10 +87,14 @@ class BatchedMLP(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: (B, N, in) -> (B, N, out)."""
         last = len(self.weights) - 1
+        low = self.hidden_dtype if torch.is_grad_enabled() else None
         for k, (w, b) in enumerate(zip(self.weights, self.biases)):
-            x = torch.baddbmm(b, x, w)
             if k < last:
-                x = torch.relu(x)
+                if low is not None:
+                    x, w, b = x.to(low), w.to(low), b.to(low)
+                x = torch.relu(torch.baddbmm(b, x, w))
+            else:
+                x = torch.baddbmm(b, x.to(w.dtype), w)
         return x
 
     def extract(self, i: int) -> nn.Sequential:
@@ -131,6 +144,19 @@ def per_model_loss(pred: torch.Tensor, data: FixedTargets) -> torch.Tensor:
     return (dist * data.weights).sum(dim=1)
 
 
+def adam(params, lr: float) -> torch.optim.Adam:
+    """Adam for ``params`` with the fused (single-kernel) update where torch has one.
+
+    On the 2-core CPU the fused step is 6x (32 coarse MLPs, 14 M parameters: 52 -> 8.6 ms) to 9x
+    (200 fine MLPs: 459 -> 52 ms) faster than the default multi-tensor one; it is the same update.
+    """
+    params = list(params)
+    try:
+        return torch.optim.Adam(params, lr=lr, fused=True)
+    except (RuntimeError, TypeError):  # a device or dtype without a fused kernel
+        return torch.optim.Adam(params, lr=lr)
+
+
 def train_fixed(
     model: BatchedMLP,
     data: FixedTargets,
@@ -146,7 +172,7 @@ def train_fixed(
     With ``lr_final`` > 0 the learning rate follows a cosine decay from ``lr`` to it; None or
     <= 0 keeps ``lr`` constant.
     """
-    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    opt = adam(model.parameters(), lr)
     sched = (
         torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(epochs, 1), eta_min=lr_final)
         if lr_final is not None and lr_final > 0

@@ -281,8 +281,12 @@ def fine_mapping(
     generator: torch.Generator | None = None,
     device: torch.device | str = "cpu",
     progress: Progress | None = None,
+    hidden_dtype: torch.dtype | None = None,
 ) -> FineResult:
-    """Deform R2 ``r2_vertices: (V, 3)`` onto ``points: (N, 3)`` (normalised frame) -> R3."""
+    """Deform R2 ``r2_vertices: (V, 3)`` onto ``points: (N, 3)`` (normalised frame) -> R3.
+
+    ``hidden_dtype``: see :class:`BatchedMLP` (None: float32 throughout).
+    """
     cfg = config or FineConfig()
     p = np.asarray(points, np.float64)
     r2 = np.asarray(r2_vertices, np.float64)
@@ -329,7 +333,7 @@ def fine_mapping(
     for g in groups:
         sub = [locs[j] for j in g]
         targets = [_cloud_targets(p, lm, j, locs[j]) for j in g]
-        model = BatchedMLP(len(g), generator=gen, device=dev)
+        model = BatchedMLP(len(g), generator=gen, device=dev, hidden_dtype=hidden_dtype)
         if cfg.residual:  # start every displacement at exactly zero: R3 = R2 before training
             model.zero_output()
         data = _batch(sub, targets, cfg.alpha, cfg.beta_3, gain, dev)

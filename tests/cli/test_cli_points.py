@@ -38,6 +38,8 @@ def test_points_run_writes_isomorphic_mesh_and_report(tmp_path: Path) -> None:
     assert report["reference_vertices"] == 642 and report["reference_faces"] == 1280
     assert [s["name"] for s in report["stages"]] == ["global", "coarse"]
     assert all(s["seconds"] > 0 for s in report["stages"])
+    assert report["machine"]["device"] == "cpu"
+    assert report["machine"]["precision"] in ("float32", "bfloat16")
     # The mesh is in the input's units and frame, and hugs the cloud (semi-axes 30-60 mm).
     d = point_to_mesh(pts, v, f)
     assert d.mean() < 0.004

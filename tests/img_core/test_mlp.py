@@ -55,3 +55,33 @@ def test_reset_only_selected_models() -> None:
         torch.testing.assert_close(b[0], w[0])
         torch.testing.assert_close(b[2], w[2])
         assert not torch.equal(b[1], w[1])
+
+
+def _fit(hidden_dtype: torch.dtype | None) -> tuple[BatchedMLP, FixedTargets]:
+    gen = torch.Generator().manual_seed(5)
+    model = BatchedMLP(2, widths=(3, 64, 64, 3), generator=gen, hidden_dtype=hidden_dtype)
+    x = torch.rand(2, 300, 3, generator=gen) * 2 - 1
+    data = FixedTargets(x, torch.sin(2 * x) * 0.5, torch.full((2, 300), 1 / 300))
+    return model, data
+
+
+def test_bfloat16_hidden_layers_round_in_training_only() -> None:
+    low, _ = _fit(torch.bfloat16)
+    exact, data = _fit(None)
+    train_out = low(data.inputs)
+    assert train_out.dtype == torch.float32
+    ref = exact(data.inputs).detach()
+    err = (train_out.detach() - ref).abs().max() / ref.abs().max()
+    assert 0 < err < 0.03  # bfloat16 rounding shows, and stays small
+    with torch.no_grad():  # evaluations are exact float32
+        torch.testing.assert_close(low(data.inputs), ref, rtol=0, atol=0)
+
+
+def test_bfloat16_hidden_layers_train_as_well_as_float32() -> None:
+    losses = {}
+    for name, dtype in (("bf16", torch.bfloat16), ("fp32", None)):
+        model, data = _fit(dtype)
+        start = per_model_loss(model(data.inputs), data).detach()
+        losses[name] = train_fixed(model, data, epochs=300, lr=3e-3)
+        assert (losses[name] < 0.1 * start).all()
+    assert (losses["bf16"] < 1.5 * losses["fp32"] + 2e-3).all()
