@@ -34,7 +34,12 @@ class CoarseConfig:
     """Training steps of the second pass (targets: the weight-fused outputs).
 
     Measured on the bunny from one R1 (PM 0.68 mm): 100 + 60 residual steps with cosine decay
-    0.35 mm in 59 s; the former 150 + 100 constant-rate steps of the position 0.37 mm in 87 s."""
+    0.35 mm in 59 s; the former 150 + 100 constant-rate steps of the position 0.37 mm in 87 s.
+    Longer runs give a closer R2 but not a closer R3: from 800-step R1s at 2,562 vertices,
+    300 + 200 steps took R2 from 0.195 / 0.204 / 0.323 (box / Max Planck / rabbit) to 0.184 /
+    0.173 / 0.299 mm, while R3 went from 0.143 / 0.119 / 0.191 to 0.148 / 0.119 / 0.221: the
+    longer fits bunch the vertices (edge-length variation 0.28 / 0.40 / 0.46 -> 0.34 / 0.44 /
+    0.65), which the fine stage cannot undo."""
     lr: float = 1e-3
     """Adam learning rate at the start of each pass."""
     lr_final: float = 1e-4

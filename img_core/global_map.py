@@ -26,8 +26,14 @@ class GlobalConfig:
 
     5 as in the authors' demo for clean clouds; measured on the bunny (300 steps): PM 0.86 mm
     at 5 against 1.47 mm at 2."""
-    epochs: int = 400
-    """Training steps; the Sinkhorn matching is solved again after every step."""
+    epochs: int = 800
+    """Training steps; the Sinkhorn matching is solved again after every step.
+
+    800 (the authors' demo uses 600), affordable since the bfloat16 training steps: R1's PM
+    distance at 36,002 vertices, seeds 0 and 1, 400 -> 600 -> 800 steps: box 0.35 / 0.47 ->
+    0.32 / 0.35 -> 0.24 / 0.27 mm, Max Planck 0.45 / 0.37 -> 0.25 / 0.32 -> 0.22 / 0.21, rabbit
+    0.48 / 0.52 -> 0.49 / 0.38 -> 0.30 / 0.37 (paper: 0.39 / 0.48 / 0.39); about 45 s on the
+    2-core CPU."""
     lr: float = 1e-3
     """Adam learning rate."""
     lr_final: float = 1e-4
