@@ -94,8 +94,8 @@ def resolve_precision(precision: str, device: torch.device) -> torch.dtype | Non
     ``auto`` picks bfloat16 only where it was measured to pay: a CPU with AMX tiles. On the 2-core
     Xeon (AMX-bf16) one training step of the MLP took, float32 -> bfloat16 hidden layers:
     global (1 MLP, 2,500 samples) 28 -> 9 ms, coarse (32 MLPs x 250) 126 -> 63 ms. Without
-    AMX, bfloat16 matmuls are emulated and slower, and on CUDA it is untested, so ``auto`` keeps
-    float32 there; ``bfloat16`` forces it anywhere.
+    AMX (bfloat16 matmuls without hardware support) and on CUDA it was not measured, so
+    ``auto`` keeps float32 there; ``bfloat16`` forces it anywhere.
     """
     if precision not in PRECISIONS:
         raise InputError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
