@@ -106,6 +106,11 @@ def resolve_precision(precision: str, device: torch.device) -> torch.dtype | Non
     return None
 
 
+def precision_name(hidden_dtype: torch.dtype | None) -> str:
+    """``float32`` or ``bfloat16``: the name of a :func:`resolve_precision` result."""
+    return "float32" if hidden_dtype is None else str(hidden_dtype).removeprefix("torch.")
+
+
 def check_stages(stages: Sequence[str]) -> tuple[str, ...]:
     """Stages must be a prefix of global, coarse, fine (each step needs the previous one)."""
     names = tuple(s.strip() for s in stages if s.strip())
@@ -180,6 +185,5 @@ def generate(
                 },
             )
         )
-    precision = "bfloat16" if low is not None else "float32"
     return Generation(reference=ref, normalization=norm, stages=tuple(results), device=str(dev),
-                      precision=precision)
+                      precision=precision_name(low))

@@ -31,7 +31,7 @@ import torch
 
 from img_core import bench_data as bd
 from img_core import metrics
-from img_core.api import generate, resolve_device, resolve_precision
+from img_core.api import PRECISIONS, generate, precision_name, resolve_device, resolve_precision
 from img_core.config import STAGES, ImgConfig, scaled_epochs
 from img_core.errors import ImgError, InputError
 from img_core.reference import ReferenceMesh, icosphere_reference
@@ -339,6 +339,12 @@ def _ints(text: str) -> list[int]:
     return [int(t) for t in text.split(",") if t.strip()]
 
 
+def _precision_info(precision: str, device: str) -> str:
+    """The machine table's precision row: float32, or the low type and where it applies."""
+    name = precision_name(resolve_precision(precision, torch.device(device)))
+    return name if name == "float32" else f"{name} hidden layers in training"
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m img_core.bench", description=__doc__.split("\n")[0])
     p.add_argument("--experiments", default="1,2,3,4", help="comma list of 1,2,3,4")
@@ -370,7 +376,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--data-seed", type=int, default=0, help="seed of point reduction and noise")
     p.add_argument("--device", default="auto", help="auto, cpu or cuda")
-    p.add_argument("--precision", default="auto", choices=("auto", "float32", "bfloat16"),
+    p.add_argument("--precision", default="auto", choices=PRECISIONS,
                    help="hidden layers' arithmetic in training (ImgConfig.precision)")
     p.add_argument(
         "--quick",
@@ -456,9 +462,7 @@ def _main(args: argparse.Namespace) -> int:
         {
             "seeds": _seed_summary(runner),
             "epoch scale": f"{scale:g}",
-            "precision": "bfloat16 hidden layers in training"
-            if resolve_precision(config.precision, torch.device(device)) is not None
-            else "float32",
+            "precision": _precision_info(config.precision, device),
             "input points": f"{args.points} per shape (farthest-point subset of the truth's "
             "vertices); box and scan: the authors' clouds",
             "data": str(data_dir) if have_data else "procedural shapes (data not found)",

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from img_core.api import cpu_has_amx, resolve_precision
+from img_core.api import cpu_has_amx, precision_name, resolve_precision
 from img_core.errors import InputError
 
 CPU = torch.device("cpu")
@@ -26,3 +26,8 @@ def test_auto_uses_bfloat16_only_on_an_amx_cpu() -> None:
 def test_unknown_precision_is_refused_by_name() -> None:
     with pytest.raises(InputError, match="precision must be one of auto, float32, bfloat16"):
         resolve_precision("fp16", CPU)
+
+
+def test_resolved_precisions_have_their_option_names() -> None:
+    assert precision_name(resolve_precision("float32", CPU)) == "float32"
+    assert precision_name(resolve_precision("bfloat16", CPU)) == "bfloat16"
