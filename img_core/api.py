@@ -13,7 +13,9 @@ import torch
 from img_core.coarse_map import coarse_mapping
 from img_core.config import STAGES, ImgConfig
 from img_core.errors import InputError
+from img_core.fine.blocks import point_spacing
 from img_core.global_map import global_mapping
+from img_core.holes import fill_holes
 from img_core.mlp import Progress
 from img_core.normalize import Normalization, check_points, fit_normalization
 from img_core.reference import ReferenceMesh, icosphere_reference
@@ -147,41 +149,49 @@ def generate(
     rng = np.random.default_rng(int(seed))
     results: list[StageResult] = []
 
+    spacing = point_spacing(p)
+
+    def filled(vertices: np.ndarray) -> tuple[np.ndarray, int]:
+        fill = fill_holes(vertices, ref.faces, p, spacing, cfg.holes)
+        return fill.vertices, int(fill.filled.size)
+
     t0 = time.perf_counter()
     g = global_mapping(p, ref, cfg.global_map, cfg.sinkhorn, gen, dev, progress, low)
+    current, n_filled = filled(g.vertices)
     results.append(
         StageResult(
-            "global", norm.invert(g.vertices), time.perf_counter() - t0, g.loss,
+            "global", norm.invert(current), time.perf_counter() - t0, g.loss,
             {"restarts": g.restarts, "normal_agreement": g.normal_agreement,
-             "init": cfg.global_map.init},
+             "init": cfg.global_map.init, "filled_vertices": n_filled},
         )
     )
-    current = g.vertices
     if "coarse" in names:
         t0 = time.perf_counter()
         c = coarse_mapping(p, ref, current, cfg.coarse, cfg.sinkhorn, gen, rng, dev, progress,
                            low)
+        current, n_filled = filled(c.vertices)
         results.append(
             StageResult(
-                "coarse", norm.invert(c.vertices), time.perf_counter() - t0, c.loss,
-                {"local_meshes_trained": c.trained, "kept_global": c.kept_r1},
+                "coarse", norm.invert(current), time.perf_counter() - t0, c.loss,
+                {"local_meshes_trained": c.trained, "kept_global": c.kept_r1,
+                 "filled_vertices": n_filled},
             )
         )
-        current = c.vertices
     if "fine" in names:
         from img_core.fine.stage import fine_mapping
 
         t0 = time.perf_counter()
         f = fine_mapping(p, ref, current, cfg.fine, cfg.sinkhorn, gen, dev, progress, low)
+        current, n_filled = filled(f.vertices)
         results.append(
             StageResult(
-                "fine", norm.invert(f.vertices), time.perf_counter() - t0, f.loss,
+                "fine", norm.invert(current), time.perf_counter() - t0, f.loss,
                 {
                     "tau_e": f.tau_e / norm.scale, "blocks": f.n_blocks, "local_meshes": f.n_local,
                     "untangled_vertices": f.untangled, "rejected_local_meshes": f.rejected,
                     "loss_first_pass": f.loss_first, "kept_coarse": f.kept_r2,
                     "noise_spacings": f.noise, "skipped_noisy": f.skipped,
-                    "outliers_left_out": f.outliers,
+                    "outliers_left_out": f.outliers, "filled_vertices": n_filled,
                 },
             )
         )

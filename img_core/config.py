@@ -8,6 +8,7 @@ from img_core.coarse_map import CoarseConfig
 from img_core.errors import InputError
 from img_core.fine.config import FineConfig
 from img_core.global_map import GlobalConfig
+from img_core.holes import HoleConfig
 from img_core.reference import TAU_A
 from img_core.sinkhorn import SinkhornConfig
 
@@ -27,6 +28,8 @@ class ImgConfig:
     """Step 3 (fine local mapping)."""
     sinkhorn: SinkhornConfig = field(default_factory=SinkhornConfig)
     """Correspondence solver shared by all steps."""
+    holes: HoleConfig = field(default_factory=HoleConfig)
+    """Fill of the vertices that no point supports, after every step (:mod:`img_core.holes`)."""
     tau_a: float = TAU_A
     """Angular radius (rad) of the 32 coarse local meshes."""
     precision: str = "auto"
@@ -61,6 +64,7 @@ __all__ = [
     "CoarseConfig",
     "FineConfig",
     "GlobalConfig",
+    "HoleConfig",
     "ImgConfig",
     "SinkhornConfig",
     "scaled_epochs",

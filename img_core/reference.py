@@ -196,9 +196,14 @@ def mesh_reference(vertices: np.ndarray, faces: np.ndarray, tau_a: float = TAU_A
     return ReferenceMesh(vertices=v, faces=f, directions=d, coarse=coarse_local_meshes(d, tau_a))
 
 
+def mesh_edges(faces: np.ndarray) -> np.ndarray:
+    """Unique undirected edges (E, 2) of triangles ``faces: (F, 3)``."""
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    return np.unique(np.sort(e, axis=1), axis=0)
+
+
 def _edge_count(faces: np.ndarray) -> int:
-    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    return int(np.unique(e, axis=0).shape[0])
+    return int(mesh_edges(faces).shape[0])
 
 
 def _check_mesh(v: np.ndarray, f: np.ndarray) -> None:

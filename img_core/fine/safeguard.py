@@ -12,12 +12,7 @@ import numpy as np
 
 from img_core.errors import InputError
 from img_core.metrics import overlapping_boxes, triangles_intersect
-
-
-def mesh_edges(faces: np.ndarray) -> np.ndarray:
-    """Unique undirected edges (E, 2) of triangles ``faces: (F, 3)``."""
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    return np.unique(np.sort(e, axis=1), axis=0)
+from img_core.reference import mesh_edges
 
 
 def limit_strain(base: np.ndarray, moved: np.ndarray, faces: np.ndarray, max_strain: float,

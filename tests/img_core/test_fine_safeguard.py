@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from img_core.errors import InputError
-from img_core.fine.safeguard import intersecting_pairs, limit_strain, mesh_edges, untangle
+from img_core.fine.safeguard import intersecting_pairs, limit_strain, untangle
 from img_core.metrics import self_intersections
-from img_core.reference import geodesic_icosphere
+from img_core.reference import geodesic_icosphere, mesh_edges
 
 
 def test_coherent_displacements_pass_unchanged():

@@ -1,0 +1,157 @@
+"""Holes in the cloud: flat gaps that no point supports are filled from the mesh around them.
+
+A turntable scan has no points where the object stood on the table. The mapping steps only see
+points, so there the mesh goes wherever its neighbours drag it: balanced Sinkhorn matching pulls
+the sphere's samples onto the hole's rim and the few triangles left spanning it sag into the
+object. On the authors' iPhone box scan (no points on most of the bottom face) the fine mesh
+dented up to 10 mm into the cube there.
+
+A hole is a connected set of triangles whose centroids lie farther than ``support`` median point
+spacings from every point. It is filled only when it is flat (the vertices of its triangles lie
+near a plane), as a table leaves it: the mesh's vertices in it that no point supports are replaced
+by the harmonic interpolation of all the others (the uniform graph Laplacian is zero at the
+unknowns), the flattest surface spanning the rim. A mesh bridging a concavity of the object (the
+clean bunny's mesh webs over two such gaps, flatness 0.21 and 0.26) is no missing-data hole, and
+a membrane there is worse than the mapping's surface: its unsupported vertices went from 5.8 to
+8.2 mm off the truth.
+
+Measured on the iPhone box scan, fine mesh of seed 0, PM against the cube in mm: 1.560 unfilled;
+harmonic 1.358 at 1.5 spacings, 1.348 at 1, 1.374 at 2, 1.423 at 3; biharmonic (bi-Laplacian,
+continues the rim's curvature) 1.408 at 1.5. The bottom hole's flatness: 0.065.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+from scipy.sparse.linalg import spsolve
+from scipy.spatial import cKDTree
+
+from img_core.errors import InputError
+from img_core.reference import mesh_edges
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class HoleConfig:
+    """Options of the hole fill applied after every mapping step."""
+
+    enabled: bool = True
+    """False: leave the mesh in holes where the mapping put it (the paper's behaviour)."""
+    support: float = 1.5
+    """A vertex (or triangle centroid) is supported when a point lies within this many median
+    point spacings. On a well-fitted surface every vertex is within about one spacing of a point
+    (the points' covering radius), so 1.5 leaves fitted regions alone."""
+    flatness: float = 0.15
+    """Holes are filled when the smallest over the largest standard deviation of their vertices
+    (principal axes) is below this: 0.065 for the box scan's bottom, 0.21-0.26 for the webs of
+    the clean bunny's mesh."""
+
+
+@dataclass(frozen=True)
+class FillResult:
+    """``vertices`` (V, 3) after the fill, the ids of the vertices filled in, holes filled."""
+
+    vertices: np.ndarray
+    filled: np.ndarray
+    holes: int
+
+
+def graph_laplacian(faces: np.ndarray, n_vertices: int) -> sp.csr_matrix:
+    """Uniform (combinatorial) Laplacian D - A of the edge graph of ``faces: (F, 3)``."""
+    e = mesh_edges(faces)
+    rows = np.concatenate([e[:, 0], e[:, 1]])
+    cols = np.concatenate([e[:, 1], e[:, 0]])
+    adj = sp.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(n_vertices, n_vertices))
+    return (sp.diags(np.asarray(adj.sum(axis=1)).ravel()) - adj).tocsr()
+
+
+def unsupported(x: np.ndarray, tree: cKDTree, radius: float) -> np.ndarray:
+    """(M,) bool: positions ``x: (M, 3)`` with no point of ``tree`` within ``radius``."""
+    d, _ = tree.query(x, distance_upper_bound=radius)
+    return ~np.isfinite(d)
+
+
+def find_holes(vertices: np.ndarray, faces: np.ndarray, tree: cKDTree,
+               radius: float) -> list[np.ndarray]:
+    """Vertex ids of each hole: connected (by a shared vertex) triangles ``faces: (F, 3)`` whose
+    centroids have no point of ``tree`` within ``radius``."""
+    bad = np.flatnonzero(unsupported(vertices[faces].mean(axis=1), tree, radius))
+    if bad.size == 0:
+        return []
+    rows = np.repeat(np.arange(bad.size), 3)
+    inc = sp.csr_matrix((np.ones(rows.size), (rows, faces[bad].ravel())),
+                        shape=(bad.size, vertices.shape[0]))
+    _, label = connected_components((inc @ inc.T) > 0, directed=False)
+    return [np.unique(faces[bad[label == c]]) for c in range(label.max() + 1)]
+
+
+def flatness(x: np.ndarray) -> float:
+    """Smallest over largest principal standard deviation of ``x: (M, 3)`` (0: on a plane)."""
+    if x.shape[0] < 3:
+        return 0.0
+    sv = np.linalg.svd(x - x.mean(axis=0), compute_uv=False)
+    return float(sv[-1] / sv[0]) if sv[0] > 0 else 0.0
+
+
+def harmonic_fill(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray) -> np.ndarray:
+    """``vertices`` with the ``free`` ones ((V,) bool) moved to the harmonic fill of the rest.
+
+    Free vertices in a connected part of the mesh with no fixed vertex keep their positions (the
+    problem has no boundary there).
+    """
+    v = np.asarray(vertices, np.float64)
+    free = np.asarray(free, bool)
+    if free.shape != (v.shape[0],):
+        raise InputError(f"free mask must have one entry per vertex, got {free.shape}")
+    out = v.copy()
+    if not free.any() or free.all():
+        return out
+    lap = graph_laplacian(np.asarray(faces, np.int64), v.shape[0])
+    # Only free vertices whose component (of the free subgraph plus its rim) reaches a fixed one.
+    n_comp, label = connected_components(lap[free][:, free] != 0, directed=False)
+    touches = np.zeros(n_comp, bool)
+    rim = (lap[free][:, ~free] != 0).sum(axis=1).A1 > 0
+    touches[label[rim]] = True
+    solve = np.flatnonzero(free)[touches[label]]
+    if solve.size == 0:
+        return out
+    fixed = np.setdiff1d(np.arange(v.shape[0]), solve)
+    a = lap[solve][:, solve].tocsc()
+    b = -(lap[solve][:, fixed] @ v[fixed])
+    out[solve] = np.asarray(spsolve(a, b)).reshape(-1, 3)
+    return out
+
+
+def fill_holes(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray,
+               spacing: float, config: HoleConfig) -> FillResult:
+    """Fill the flat holes of a mesh (V, 3) where no point of ``points: (N, 3)`` is near.
+
+    ``spacing``: the cloud's median nearest-neighbour distance (same units as the points).
+    """
+    v = np.asarray(vertices, np.float64)
+    none = FillResult(v.copy(), np.zeros(0, np.int64), 0)
+    if not config.enabled:
+        return none
+    if not config.support > 0:
+        raise InputError(f"hole support radius must be > 0 spacings, got {config.support}")
+    f = np.asarray(faces, np.int64)
+    tree = cKDTree(points)
+    radius = config.support * spacing
+    holes = [h for h in find_holes(v, f, tree, radius) if flatness(v[h]) < config.flatness]
+    if not holes:
+        return none
+    cand = np.concatenate(holes)
+    ids = cand[unsupported(v[cand], tree, radius)]
+    if ids.size == 0 or ids.size == v.shape[0]:
+        return none
+    free = np.zeros(v.shape[0], bool)
+    free[ids] = True
+    log.info("hole fill: %d flat hole(s), %d of %d vertices had no point within %.3g",
+             len(holes), ids.size, len(v), radius)
+    return FillResult(harmonic_fill(v, f, free), np.sort(ids), len(holes))
