@@ -7,8 +7,9 @@ object. On the authors' iPhone box scan (no points on most of the bottom face) t
 dented up to 10 mm into the cube there.
 
 A hole is a connected set of triangles whose centroids lie farther than ``support`` median point
-spacings from every point. It is filled only when it is flat (the vertices of its triangles lie
-near a plane), as a table leaves it: the mesh's vertices in it that no point supports are replaced
+spacings from every point. It is filled only when it is wide (``min_size``: not a gap between
+neighbouring points) and flat (the vertices of its triangles lie near a plane), as a table leaves
+it: the mesh's vertices in it that no point supports are replaced
 by the harmonic interpolation of all the others (the uniform graph Laplacian is zero at the
 unknowns), the flattest surface spanning the rim. A mesh bridging a concavity of the object (the
 clean bunny's mesh webs over two such gaps, flatness 0.21 and 0.26) is no missing-data hole, and
@@ -47,6 +48,10 @@ class HoleConfig:
     """A vertex (or triangle centroid) is supported when a point lies within this many median
     point spacings. On a well-fitted surface every vertex is within about one spacing of a point
     (the points' covering radius), so 1.5 leaves fitted regions alone."""
+    min_size: float = 3.0
+    """Holes whose vertices spread less than this many spacings (largest principal standard
+    deviation) are gaps between points, not missing parts, and are left alone: the box scan's
+    bottom hole spreads 11.2 spacings, the other gaps of the box scan and the bunny 0.8-2.2."""
     flatness: float = 0.15
     """Holes are filled when the smallest over the largest standard deviation of their vertices
     (principal axes) is below this: 0.065 for the box scan's bottom, 0.21-0.26 for the webs of
@@ -91,12 +96,24 @@ def find_holes(vertices: np.ndarray, faces: np.ndarray, tree: cKDTree,
     return [np.unique(faces[bad[label == c]]) for c in range(label.max() + 1)]
 
 
+def principal_spread(x: np.ndarray) -> np.ndarray:
+    """(3,) standard deviations of ``x: (M, 3)`` along its principal axes, largest first."""
+    if x.shape[0] < 2:
+        return np.zeros(3)
+    sv = np.linalg.svd(x - x.mean(axis=0), compute_uv=False) / np.sqrt(x.shape[0])
+    return np.pad(sv, (0, 3 - sv.size))
+
+
 def flatness(x: np.ndarray) -> float:
     """Smallest over largest principal standard deviation of ``x: (M, 3)`` (0: on a plane)."""
-    if x.shape[0] < 3:
-        return 0.0
-    sv = np.linalg.svd(x - x.mean(axis=0), compute_uv=False)
-    return float(sv[-1] / sv[0]) if sv[0] > 0 else 0.0
+    sd = principal_spread(x)
+    return float(sd[2] / sd[0]) if sd[0] > 0 else 0.0
+
+
+def is_flat_hole(x: np.ndarray, spacing: float, config: HoleConfig) -> bool:
+    """Whether hole vertices ``x: (M, 3)`` are a missing flat part: wide and near a plane."""
+    sd = principal_spread(x)
+    return bool(sd[0] >= config.min_size * spacing and sd[2] < config.flatness * sd[0])
 
 
 def harmonic_fill(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray) -> np.ndarray:
@@ -143,7 +160,7 @@ def fill_holes(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray,
     f = np.asarray(faces, np.int64)
     tree = cKDTree(points)
     radius = config.support * spacing
-    holes = [h for h in find_holes(v, f, tree, radius) if flatness(v[h]) < config.flatness]
+    holes = [h for h in find_holes(v, f, tree, radius) if is_flat_hole(v[h], spacing, config)]
     if not holes:
         return none
     cand = np.concatenate(holes)
