@@ -7,18 +7,21 @@ object. On the authors' iPhone box scan (no points on most of the bottom face) t
 dented up to 10 mm into the cube there.
 
 A hole is a connected set of triangles whose centroids lie farther than ``support`` median point
-spacings from every point. It is filled only when it is wide (``min_size``: not a gap between
-neighbouring points) and flat (the vertices of its triangles lie near a plane), as a table leaves
-it: the mesh's vertices in it that no point supports are replaced
-by the harmonic interpolation of all the others (the uniform graph Laplacian is zero at the
-unknowns), the flattest surface spanning the rim. A mesh bridging a concavity of the object (the
-clean bunny's mesh webs over two such gaps, flatness 0.21 and 0.26) is no missing-data hole, and
-a membrane there is worse than the mapping's surface: its unsupported vertices went from 5.8 to
-8.2 mm off the truth.
+spacings from every point. It is filled only when it looks like what a table leaves: wide
+(``min_size``: not a gap between neighbouring points), flat, and dented (the mesh sags into the
+object there). Width and flatness are judged on its rim, the supported vertices of its
+triangles. The vertices in a filled hole that no point supports are replaced by the harmonic
+interpolation of all the others (the uniform graph Laplacian is zero at the unknowns), the
+flattest surface spanning the rim.
+
+Left alone: a mesh bridging a concavity of the object (the clean bunny's mesh webs over two such
+gaps, rim flatness 0.21 and 0.25; a membrane there put its unsupported vertices 8.2 mm off the
+truth instead of 5.8), and a hole the mesh bulges out of (a missing cap of a round object, whose
+rim is flat too), where the mapping's surface continues the curvature around it.
 
 Measured on the iPhone box scan, fine mesh of seed 0, PM against the cube in mm: 1.560 unfilled;
 harmonic 1.358 at 1.5 spacings, 1.348 at 1, 1.374 at 2, 1.423 at 3; biharmonic (bi-Laplacian,
-continues the rim's curvature) 1.408 at 1.5. The bottom hole's flatness: 0.065.
+continues the rim's curvature) 1.408 at 1.5. The bottom hole's rim flatness: 0.04.
 """
 
 from __future__ import annotations
@@ -49,13 +52,13 @@ class HoleConfig:
     point spacings. On a well-fitted surface every vertex is within about one spacing of a point
     (the points' covering radius), so 1.5 leaves fitted regions alone."""
     min_size: float = 3.0
-    """Holes whose vertices spread less than this many spacings (largest principal standard
+    """Holes whose rims spread less than this many spacings (largest principal standard
     deviation) are gaps between points, not missing parts, and are left alone: the box scan's
-    bottom hole spreads 11.2 spacings, the other gaps of the box scan and the bunny 0.8-2.2."""
+    bottom hole spreads 12 spacings, the other gaps of the box scan and the bunny 1.0-2.2."""
     flatness: float = 0.15
-    """Holes are filled when the smallest over the largest standard deviation of their vertices
-    (principal axes) is below this: 0.065 for the box scan's bottom, 0.21-0.26 for the webs of
-    the clean bunny's mesh."""
+    """Holes are filled only when the smallest over the largest standard deviation of their rim's
+    vertices (principal axes) is below this: 0.04 for the box scan's bottom, 0.21-0.25 for the
+    webs of the clean bunny's mesh."""
 
 
 @dataclass(frozen=True)
@@ -96,24 +99,34 @@ def find_holes(vertices: np.ndarray, faces: np.ndarray, tree: cKDTree,
     return [np.unique(faces[bad[label == c]]) for c in range(label.max() + 1)]
 
 
-def principal_spread(x: np.ndarray) -> np.ndarray:
-    """(3,) standard deviations of ``x: (M, 3)`` along its principal axes, largest first."""
-    if x.shape[0] < 2:
-        return np.zeros(3)
-    sv = np.linalg.svd(x - x.mean(axis=0), compute_uv=False) / np.sqrt(x.shape[0])
-    return np.pad(sv, (0, 3 - sv.size))
+def principal_axes(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Standard deviations (3,) of ``x: (M, 3)`` along its principal axes, largest first, and
+    the axes as rows (3, 3)."""
+    if x.shape[0] < 3:
+        return np.zeros(3), np.eye(3)
+    _, sv, vt = np.linalg.svd(x - x.mean(axis=0), full_matrices=False)
+    return sv / np.sqrt(x.shape[0]), vt
 
 
 def flatness(x: np.ndarray) -> float:
     """Smallest over largest principal standard deviation of ``x: (M, 3)`` (0: on a plane)."""
-    sd = principal_spread(x)
+    sd, _ = principal_axes(x)
     return float(sd[2] / sd[0]) if sd[0] > 0 else 0.0
 
 
-def is_flat_hole(x: np.ndarray, spacing: float, config: HoleConfig) -> bool:
-    """Whether hole vertices ``x: (M, 3)`` are a missing flat part: wide and near a plane."""
-    sd = principal_spread(x)
-    return bool(sd[0] >= config.min_size * spacing and sd[2] < config.flatness * sd[0])
+def is_table_hole(rim: np.ndarray, sag: np.ndarray, centre: np.ndarray, spacing: float,
+                  config: HoleConfig) -> bool:
+    """Whether a hole is a missing flat part the mesh dents into: its rim (the supported vertices
+    of its triangles, ``rim: (M, 3)``) is wide and near a plane, and its unsupported vertices
+    ``sag: (K, 3)`` lie, on average, on the inner side of that plane (towards ``centre``, the
+    mesh's centroid). A hole the mesh bulges out of (a missing cap of a round object) keeps the
+    mapping's surface, which continues the curvature around it."""
+    sd, axes = principal_axes(rim)
+    if not (sd[0] >= config.min_size * spacing and sd[2] < config.flatness * sd[0]):
+        return False
+    middle = rim.mean(axis=0)
+    outward = axes[2] if axes[2] @ (middle - centre) >= 0 else -axes[2]
+    return bool(((sag - middle) @ outward).mean() < 0)
 
 
 def harmonic_fill(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray) -> np.ndarray:
@@ -160,15 +173,15 @@ def fill_holes(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray,
     f = np.asarray(faces, np.int64)
     tree = cKDTree(points)
     radius = config.support * spacing
-    holes = [h for h in find_holes(v, f, tree, radius) if is_flat_hole(v[h], spacing, config)]
-    if not holes:
-        return none
-    cand = np.concatenate(holes)
-    ids = cand[unsupported(v[cand], tree, radius)]
+    holes, free, centre = 0, np.zeros(v.shape[0], bool), v.mean(axis=0)
+    for h in find_holes(v, f, tree, radius):
+        lone = unsupported(v[h], tree, radius)
+        if lone.any() and is_table_hole(v[h[~lone]], v[h[lone]], centre, spacing, config):
+            holes += 1
+            free[h[lone]] = True
+    ids = np.flatnonzero(free)
     if ids.size == 0 or ids.size == v.shape[0]:
         return none
-    free = np.zeros(v.shape[0], bool)
-    free[ids] = True
     log.info("hole fill: %d flat hole(s), %d of %d vertices had no point within %.3g",
-             len(holes), ids.size, len(v), radius)
-    return FillResult(harmonic_fill(v, f, free), np.sort(ids), len(holes))
+             holes, ids.size, len(v), radius)
+    return FillResult(harmonic_fill(v, f, free), ids, holes)

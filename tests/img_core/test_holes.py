@@ -22,39 +22,44 @@ def cube_mesh(frequency: int = 16) -> tuple[np.ndarray, np.ndarray]:
     return v / np.abs(v).max(axis=1, keepdims=True), f
 
 
-def cube_points(n: int, rng: np.random.Generator) -> np.ndarray:
-    """Uniform points on the cube's surface, none in the middle of the bottom face."""
-    axis = rng.integers(0, 3, n)
-    side = rng.choice([-1.0, 1.0], n)
-    p = rng.uniform(-1, 1, (n, 3))
-    p[np.arange(n), axis] = side
+def cube_points(per_side: int) -> np.ndarray:
+    """A grid of points on each face of the cube, none in the middle of the bottom face."""
+    g = (np.arange(per_side) + 0.5) / per_side * 2 - 1
+    a, b = (x.ravel() for x in np.meshgrid(g, g))
+    faces = []
+    for axis in range(3):
+        for side in (-1.0, 1.0):
+            p = np.insert(np.c_[a, b], axis, side, axis=1)
+            faces.append(p)
+    p = np.concatenate(faces)
     in_hole = (p[:, 2] == -1.0) & (np.abs(p[:, :2]).max(axis=1) < HOLE)
     return p[~in_hole]
 
 
 def dented(v: np.ndarray) -> np.ndarray:
-    """The bottom face pushed into the cube inside the hole, deepest (0.28) at its centre."""
+    """The bottom face pushed into the cube inside the hole (from 0.15 inside its edge, so that
+    the rim stays flat), deepest (0.22) at its centre."""
     out = v.copy()
     m = np.abs(v[:, :2]).max(axis=1)
-    bottom = np.isclose(v[:, 2], -1.0) & (m < HOLE)
-    out[bottom, 2] += 0.4 * (HOLE - m[bottom])
+    depth = 0.4 * np.clip(HOLE - 0.15 - m, 0.0, None)
+    bottom = np.isclose(v[:, 2], -1.0)
+    out[bottom, 2] += depth[bottom]
     return out
 
 
 def test_harmonic_fill_spans_a_planar_rim_with_a_plane():
-    v, f = cube_mesh(8)
-    free = np.isclose(v[:, 2], -1.0) & (np.abs(v[:, :2]).max(axis=1) < 0.9)
-    out = harmonic_fill(dented(v) + free[:, None] * [0.0, 0.0, 0.3], f, free)
+    v, f = cube_mesh()
+    free = np.isclose(v[:, 2], -1.0) & (np.abs(v[:, :2]).max(axis=1) < 0.6)
+    out = harmonic_fill(v + free[:, None] * [0.0, 0.0, 0.3], f, free)
     assert free.sum() > 20
     np.testing.assert_allclose(out[free, 2], -1.0, atol=1e-9)
-    np.testing.assert_array_equal(out[~free], dented(v)[~free])
+    np.testing.assert_array_equal(out[~free], v[~free])
     assert np.abs(out[free, :2]).max() < 1.0  # the filled vertices stay inside the rim
 
 
 def test_a_dented_turntable_hole_is_filled_flat_and_the_rest_is_untouched():
-    rng = np.random.default_rng(0)
     v, f = cube_mesh()
-    points = cube_points(3000, rng)
+    points = cube_points(24)
     mesh = dented(v)
     res = fill_holes(mesh, f, points, point_spacing(points), HoleConfig())
     assert res.holes == 1
@@ -62,31 +67,31 @@ def test_a_dented_turntable_hole_is_filled_flat_and_the_rest_is_untouched():
     moved = np.zeros(len(v), bool)
     moved[res.filled] = True
     np.testing.assert_array_equal(res.vertices[~moved], mesh[~moved])
-    # Truth: the bottom face's grid. The dent was up to 0.28 deep; the fill leaves the sliver of
-    # it within ``support`` spacings of the rim, where vertices count as supported.
     g = np.linspace(-0.6, 0.6, 13)
     grid = np.stack([*np.meshgrid(g, g), -np.ones((13, 13))], axis=-1).reshape(-1, 3)
     before = point_to_mesh(grid, mesh, f)
     after = point_to_mesh(grid, res.vertices, f)
-    assert before.max() > 0.2
-    assert after.max() < 0.25 * before.max()
-    assert after.mean() < 0.1 * before.mean()
+    assert before.max() > 0.15
+    assert after.max() < 1e-6  # the bottom face is flat again
 
 
-def test_a_curved_hole_is_left_alone_unless_flatness_allows_it():
-    rng = np.random.default_rng(1)
+def test_a_missing_cap_is_left_alone_but_filled_when_the_mesh_dents_into_it():
     v, f = geodesic_icosphere(10)
-    d = rng.normal(size=(4000, 3))
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    points = d[d[:, 2] > -0.3]  # the cap below z = -0.3 is missing: a round hole, not a flat one
+    d, _ = geodesic_icosphere(30)
+    points = d[d[:, 2] > -0.5]  # the cap below z = -0.5 is missing: its rim is a flat circle
     spacing = point_spacing(points)
-    res = fill_holes(v, f, points, spacing, HoleConfig())
+    res = fill_holes(v, f, points, spacing, HoleConfig())  # the mesh bulges out of the rim
     assert res.holes == 0 and res.filled.size == 0
     np.testing.assert_array_equal(res.vertices, v)
-    loose = fill_holes(v, f, points, spacing, HoleConfig(flatness=1.0))
-    assert loose.holes == 1 and loose.filled.size > 20
-    # The membrane over the missing cap is flatter than the sphere: it rises towards the rim.
-    assert loose.vertices[loose.filled, 2].mean() > v[loose.filled, 2].mean() + 0.1
+    cap = v[:, 2] < -0.5
+    inward = v.copy()
+    inward[cap, 2] = -1.0 - inward[cap, 2]  # the cap mirrored into the sphere: a dent
+    res = fill_holes(inward, f, points, spacing, HoleConfig())
+    assert res.holes == 1 and res.filled.size > 20
+    assert np.isin(res.filled, np.flatnonzero(cap)).all()
+    np.testing.assert_allclose(res.vertices[res.filled, 2], -0.5, atol=0.05)
+    strict = fill_holes(inward, f, points, spacing, HoleConfig(flatness=0.01))
+    assert strict.holes == 0  # a rim made of a coarse mesh's vertices is not flat to 1 %
 
 
 def test_flatness_and_the_fill_options():
@@ -95,7 +100,7 @@ def test_flatness_and_the_fill_options():
     assert flatness(plane) < 1e-12
     assert flatness(rng.normal(size=(500, 3))) > 0.8
     v, f = cube_mesh(8)
-    points = cube_points(1500, rng)
+    points = cube_points(16)
     mesh = dented(v)
     off = fill_holes(mesh, f, points, point_spacing(points), replace(HoleConfig(), enabled=False))
     np.testing.assert_array_equal(off.vertices, mesh)
