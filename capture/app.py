@@ -29,8 +29,10 @@ def mesh_points(points: np.ndarray, args: argparse.Namespace, progress: Bars):
     """Run iMG on ``points`` (N, 3) with the CLI's options; returns the Generation."""
     import img_core
     from img_core.config import scaled_epochs
+    from img_core.holes import HoleConfig
 
-    config = dataclasses.replace(img_core.ImgConfig(), precision=args.precision)
+    config = dataclasses.replace(img_core.ImgConfig(), precision=args.precision,
+                                 holes=HoleConfig(enabled=args.fill_holes))
     return img_core.generate(
         points,
         reference=_reference(args),

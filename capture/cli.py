@@ -71,6 +71,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--device", choices=("auto", "cpu", "cuda"), default="auto", help="torch device"
     )
     mesh.add_argument(
+        "--no-fill-holes",
+        dest="fill_holes",
+        action="store_false",
+        help="leave the mesh where the mapping put it over flat holes of the cloud (by default "
+        "a hole such as the missing bottom of a turntable scan, which the mesh dents into, is "
+        "spanned flat after every stage)",
+    )
+    mesh.add_argument(
         "--precision",
         choices=("auto", "float32", "bfloat16"),
         default="auto",

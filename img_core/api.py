@@ -151,13 +151,13 @@ def generate(
 
     spacing = point_spacing(p)
 
-    def filled(vertices: np.ndarray) -> tuple[np.ndarray, int]:
+    def filled(vertices: np.ndarray):
         fill = fill_holes(vertices, ref.faces, p, spacing, cfg.holes)
-        return fill.vertices, int(fill.filled.size)
+        return fill.vertices, int(fill.filled.size), fill.hole_faces
 
     t0 = time.perf_counter()
     g = global_mapping(p, ref, cfg.global_map, cfg.sinkhorn, gen, dev, progress, low)
-    current, n_filled = filled(g.vertices)
+    current, n_filled, holes = filled(g.vertices)
     results.append(
         StageResult(
             "global", norm.invert(current), time.perf_counter() - t0, g.loss,
@@ -168,8 +168,8 @@ def generate(
     if "coarse" in names:
         t0 = time.perf_counter()
         c = coarse_mapping(p, ref, current, cfg.coarse, cfg.sinkhorn, gen, rng, dev, progress,
-                           low)
-        current, n_filled = filled(c.vertices)
+                           low, skip_faces=holes)
+        current, n_filled, holes = filled(c.vertices)
         results.append(
             StageResult(
                 "coarse", norm.invert(current), time.perf_counter() - t0, c.loss,
@@ -182,7 +182,7 @@ def generate(
 
         t0 = time.perf_counter()
         f = fine_mapping(p, ref, current, cfg.fine, cfg.sinkhorn, gen, dev, progress, low)
-        current, n_filled = filled(f.vertices)
+        current, n_filled, _ = filled(f.vertices)
         results.append(
             StageResult(
                 "fine", norm.invert(current), time.perf_counter() - t0, f.loss,

@@ -104,10 +104,15 @@ def coarse_mapping(
     device: torch.device,
     progress: Progress | None = None,
     hidden_dtype: torch.dtype | None = None,
+    skip_faces: np.ndarray | None = None,
 ) -> CoarseResult:
     """Deform each local mesh C_i of R1 (V, 3) onto its local cloud of ``points`` (N, 3).
 
     ``hidden_dtype``: see :class:`BatchedMLP` (None: float32 throughout).
+    ``skip_faces``: (F,) bool, triangles of R1 to draw no input samples from: the holes of the
+    cloud that were filled (:mod:`img_core.holes`). Samples there would be matched to the hole's
+    rim and drag the filled surface back into it; without them the MLP carries the surrounding
+    displacement across.
     """
     local = reference.coarse
     nearest, clouds = split_cloud(points, r1, local.members)
@@ -125,6 +130,9 @@ def coarse_mapping(
         members = local.members[i]
         frame = local_frame(r1[members])
         faces = local.faces_of(i, reference.faces)
+        if skip_faces is not None:
+            keep = ~skip_faces[local.face_ids_of(i, reference.faces)]
+            faces = faces[keep] if keep.any() else faces
         samples = lloyd_samples(
             frame.to_local(r1[members]), faces, ids.shape[0], rng, config.lloyd_iterations
         )

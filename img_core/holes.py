@@ -68,6 +68,8 @@ class FillResult:
     vertices: np.ndarray
     filled: np.ndarray
     holes: int
+    hole_faces: np.ndarray
+    """(F,) bool: the triangles of the filled holes (the next step samples none of them)."""
 
 
 def graph_laplacian(faces: np.ndarray, n_vertices: int) -> sp.csr_matrix:
@@ -87,8 +89,8 @@ def unsupported(x: np.ndarray, tree: cKDTree, radius: float) -> np.ndarray:
 
 def find_holes(vertices: np.ndarray, faces: np.ndarray, tree: cKDTree,
                radius: float) -> list[np.ndarray]:
-    """Vertex ids of each hole: connected (by a shared vertex) triangles ``faces: (F, 3)`` whose
-    centroids have no point of ``tree`` within ``radius``."""
+    """Triangle ids of each hole: connected (by a shared vertex) triangles ``faces: (F, 3)``
+    whose centroids have no point of ``tree`` within ``radius``."""
     bad = np.flatnonzero(unsupported(vertices[faces].mean(axis=1), tree, radius))
     if bad.size == 0:
         return []
@@ -96,7 +98,7 @@ def find_holes(vertices: np.ndarray, faces: np.ndarray, tree: cKDTree,
     inc = sp.csr_matrix((np.ones(rows.size), (rows, faces[bad].ravel())),
                         shape=(bad.size, vertices.shape[0]))
     _, label = connected_components((inc @ inc.T) > 0, directed=False)
-    return [np.unique(faces[bad[label == c]]) for c in range(label.max() + 1)]
+    return [bad[label == c] for c in range(label.max() + 1)]
 
 
 def principal_axes(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -165,23 +167,26 @@ def fill_holes(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray,
     ``spacing``: the cloud's median nearest-neighbour distance (same units as the points).
     """
     v = np.asarray(vertices, np.float64)
-    none = FillResult(v.copy(), np.zeros(0, np.int64), 0)
+    f = np.asarray(faces, np.int64)
+    in_hole = np.zeros(f.shape[0], bool)
+    none = FillResult(v.copy(), np.zeros(0, np.int64), 0, in_hole)
     if not config.enabled:
         return none
     if not config.support > 0:
         raise InputError(f"hole support radius must be > 0 spacings, got {config.support}")
-    f = np.asarray(faces, np.int64)
     tree = cKDTree(points)
     radius = config.support * spacing
     holes, free, centre = 0, np.zeros(v.shape[0], bool), v.mean(axis=0)
-    for h in find_holes(v, f, tree, radius):
+    for hole in find_holes(v, f, tree, radius):
+        h = np.unique(f[hole])
         lone = unsupported(v[h], tree, radius)
         if lone.any() and is_table_hole(v[h[~lone]], v[h[lone]], centre, spacing, config):
             holes += 1
             free[h[lone]] = True
+            in_hole[hole] = True
     ids = np.flatnonzero(free)
     if ids.size == 0 or ids.size == v.shape[0]:
         return none
     log.info("hole fill: %d flat hole(s), %d of %d vertices had no point within %.3g",
              holes, ids.size, len(v), radius)
-    return FillResult(harmonic_fill(v, f, free), ids, holes)
+    return FillResult(harmonic_fill(v, f, free), ids, holes, in_hole)

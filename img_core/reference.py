@@ -28,14 +28,18 @@ class LocalMeshes:
     def __len__(self) -> int:
         return len(self.members)
 
-    def faces_of(self, i: int, faces: np.ndarray) -> np.ndarray:
-        """(F_i, 3) triangles of local mesh ``i`` re-indexed into its own vertex order."""
+    def face_ids_of(self, i: int, faces: np.ndarray) -> np.ndarray:
+        """(F_i,) ids into ``faces`` of the triangles of local mesh ``i`` (all three vertices in
+        it), in the order of :meth:`faces_of`."""
         inside = np.zeros(int(faces.max()) + 1, dtype=bool)
         inside[self.members[i]] = True
-        keep = inside[faces].all(axis=1)
-        remap = np.full(inside.shape[0], -1, dtype=np.int64)
+        return np.flatnonzero(inside[faces].all(axis=1))
+
+    def faces_of(self, i: int, faces: np.ndarray) -> np.ndarray:
+        """(F_i, 3) triangles of local mesh ``i`` re-indexed into its own vertex order."""
+        remap = np.full(int(faces.max()) + 1, -1, dtype=np.int64)
         remap[self.members[i]] = np.arange(self.members[i].shape[0])
-        return remap[faces[keep]]
+        return remap[faces[self.face_ids_of(i, faces)]]
 
 
 @dataclass(frozen=True)
@@ -198,8 +202,13 @@ def mesh_reference(vertices: np.ndarray, faces: np.ndarray, tau_a: float = TAU_A
 
 def mesh_edges(faces: np.ndarray) -> np.ndarray:
     """Unique undirected edges (E, 2) of triangles ``faces: (F, 3)``."""
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    return np.unique(np.sort(e, axis=1), axis=0)
+    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    if e.size == 0:
+        return e.astype(np.int64)
+    # One int64 key per edge: 1-D unique is ~20x faster than unique(axis=0), same order.
+    n = np.int64(e.max()) + 1
+    key = np.unique(e[:, 0].astype(np.int64) * n + e[:, 1])
+    return np.stack([key // n, key % n], axis=1)
 
 
 def _edge_count(faces: np.ndarray) -> int:

@@ -81,3 +81,39 @@ def test_bad_reference_size(tmp_path: Path, capsys: pytest.CaptureFixture[str]) 
     write_points_ply(cloud, _ellipsoid_points())
     assert main(["--points", str(cloud), "-o", str(tmp_path / "o"), "--ref-vertices", "1000"]) == 1
     assert "10*n^2+2" in capsys.readouterr().err
+
+
+def _box_without_bottom(per_side: int = 20) -> np.ndarray:
+    """A 100 mm cube's faces as point grids, minus the middle of the bottom face (a turntable
+    scan's contact patch), in mm."""
+    g = ((np.arange(per_side) + 0.5) / per_side * 2 - 1) * 50.0
+    a, b = (x.ravel() for x in np.meshgrid(g, g))
+    p = np.concatenate([np.insert(np.c_[a, b], axis, side, axis=1)
+                        for axis in range(3) for side in (-50.0, 50.0)])
+    return p[~((p[:, 2] == -50.0) & (np.abs(p[:, :2]).max(axis=1) < 42.0))]
+
+
+@pytest.mark.slow
+def test_a_turntable_hole_is_spanned_flat_unless_disabled(tmp_path: Path) -> None:
+    cloud = tmp_path / "box.ply"
+    write_points_ply(cloud, _box_without_bottom())
+    g = np.linspace(-35.0, 35.0, 11)
+    bottom = np.stack([*np.meshgrid(g, g), np.full((11, 11), -50.0)], axis=-1).reshape(-1, 3)
+    sag = {}
+    for flag in ([], ["--no-fill-holes"]):
+        out = tmp_path / f"out{len(flag)}"
+        rc = main(["--points", str(cloud), "-o", str(out), "--ref-vertices", "642",
+                   "--stages", "global,coarse", "--epochs-scale", "0.5", "-q", *flag])
+        assert rc == 0
+        v, f = read_mesh(out / "mesh.ply")
+        report = json.loads((out / "report.json").read_text())
+        filled = [s["filled_vertices"] for s in report["stages"]]
+        sag[bool(flag)] = point_to_mesh(bottom, v, f).mean()
+        if flag:
+            assert filled == [0, 0]
+        else:
+            assert filled[0] > 0  # R1 is filled; coarse then samples nothing in the hole
+    # Without the fill the mesh sags into the box over the hole (1.5 mm on average on the Intel
+    # CI machine); with it the bottom stays flatter (0.5 mm).
+    assert sag[True] > 1.0
+    assert sag[False] < 0.5 * sag[True]
