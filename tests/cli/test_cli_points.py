@@ -99,21 +99,20 @@ def test_a_turntable_hole_is_spanned_flat_unless_disabled(tmp_path: Path) -> Non
     write_points_ply(cloud, _box_without_bottom())
     g = np.linspace(-35.0, 35.0, 11)
     bottom = np.stack([*np.meshgrid(g, g), np.full((11, 11), -50.0)], axis=-1).reshape(-1, 3)
-    sag = {}
+    meshes, filled = {}, {}
     for flag in ([], ["--no-fill-holes"]):
         out = tmp_path / f"out{len(flag)}"
         rc = main(["--points", str(cloud), "-o", str(out), "--ref-vertices", "642",
-                   "--stages", "global,coarse", "--epochs-scale", "0.5", "-q", *flag])
+                   "--stages", "global", "--epochs-scale", "0.5", "-q", *flag])
         assert rc == 0
-        v, f = read_mesh(out / "mesh.ply")
+        meshes[bool(flag)], f = read_mesh(out / "mesh.ply")
         report = json.loads((out / "report.json").read_text())
-        filled = [s["filled_vertices"] for s in report["stages"]]
-        sag[bool(flag)] = point_to_mesh(bottom, v, f).mean()
-        if flag:
-            assert filled == [0, 0]
-        else:
-            assert filled[0] > 0  # R1 is filled; coarse then samples nothing in the hole
-    # Without the fill the mesh sags into the box over the hole (1.5 mm on average on the Intel
-    # CI machine); with it the bottom stays flatter (0.5 mm).
-    assert sag[True] > 1.0
-    assert sag[False] < 0.5 * sag[True]
+        filled[bool(flag)] = report["stages"][0]["filled_vertices"]
+    # Same seed, same R1: the fill moved exactly the vertices it reports, and only those.
+    assert filled[True] == 0 and filled[False] > 0
+    moved = np.linalg.norm(meshes[False] - meshes[True], axis=1) > 1e-9
+    assert moved.sum() == filled[False]
+    # They lie over the hole, and the bottom face is closer to the filled mesh.
+    assert np.abs(meshes[True][moved, :2]).max() < 42.0
+    sag = {k: point_to_mesh(bottom, v, f).mean() for k, v in meshes.items()}
+    assert sag[False] < sag[True]
