@@ -27,6 +27,18 @@ def test_console_script_help_runs() -> None:
     assert "isomorphic mesh" in proc.stdout
 
 
+def test_help_imports_neither_torch_nor_open3d() -> None:
+    code = (
+        "import sys\n"
+        "from capture.cli import main\n"
+        "try:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
+        "print(sorted(m for m in ('torch', 'open3d') if m in sys.modules))"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          check=True)
+    assert proc.stdout.strip().splitlines()[-1] == "[]"
+
+
 def test_modes_are_exclusive() -> None:
     with pytest.raises(SystemExit) as exc:
         build_parser().parse_args(["--points", "a.ply", "--live"])
