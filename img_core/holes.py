@@ -169,9 +169,8 @@ def fill_holes(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray,
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
     in_hole = np.zeros(f.shape[0], bool)
-    none = FillResult(v.copy(), np.zeros(0, np.int64), 0, in_hole)
     if not config.enabled:
-        return none
+        return FillResult(v.copy(), np.zeros(0, np.int64), 0, in_hole)
     if not config.support > 0:
         raise InputError(f"hole support radius must be > 0 spacings, got {config.support}")
     tree = cKDTree(points)
@@ -185,8 +184,9 @@ def fill_holes(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray,
             free[h[lone]] = True
             in_hole[hole] = True
     ids = np.flatnonzero(free)
-    if ids.size == 0 or ids.size == v.shape[0]:
-        return none
+    if ids.size == 0:
+        return FillResult(v.copy(), ids, 0, in_hole)
+    # A filled hole has a rim of supported vertices, so ``free`` is never all of them.
     log.info("hole fill: %d flat hole(s), %d of %d vertices had no point within %.3g",
              holes, ids.size, len(v), radius)
     return FillResult(harmonic_fill(v, f, free), ids, holes, in_hole)
