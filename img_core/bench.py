@@ -51,6 +51,9 @@ class StageMetrics:
     truth_to_mesh: float
     seconds: float
     self_intersections: int
+    pm_aligned: float | None = None
+    """PM distance to ``Shape.aligned_truth_vertices`` (the cube the box cloud lies on); None
+    for shapes without one and in records written before it existed."""
 
 
 Runs = list[dict[str, StageMetrics]]
@@ -96,6 +99,13 @@ class Runner:
                 pm = metrics.pm_distance(
                     st.vertices, gen.faces, shape.truth_vertices, shape.truth_faces
                 )
+                aligned = (
+                    None
+                    if shape.aligned_truth_vertices is None
+                    else metrics.pm_distance(
+                        st.vertices, gen.faces, shape.aligned_truth_vertices, shape.truth_faces
+                    ).value
+                )
                 si = (
                     metrics.self_intersections(st.vertices, gen.faces)
                     if self.self_intersections
@@ -108,6 +118,7 @@ class Runner:
                     float(pm.truth_to_mesh),
                     st.seconds,
                     int(si),
+                    None if aligned is None else float(aligned),
                 )
                 log.info(
                     "  %-6s PM %.3f mm  %.1f s  self-int %d", st.name, pm.value, st.seconds, si
@@ -155,7 +166,8 @@ def _progress(task: str, done: int, total: int) -> None:
 
 
 def _stat(runs: Runs, stage: str, attr: str = "pm", digits: int = 2) -> str:
-    return bd.mean_std([getattr(r[stage], attr) for r in runs if stage in r], digits)
+    values = [getattr(r[stage], attr) for r in runs if stage in r]
+    return bd.mean_std([v for v in values if v is not None], digits)
 
 
 def _si(runs: Runs, stage: str) -> str:
@@ -185,6 +197,9 @@ NOTES1 = (
     "the input's surface exactly would score about this; the authors' box cloud lies on a cube "
     "moved 0.235 mm from the truth's, and that cube itself has PM 0.12 mm to the truth.",
     "self-int.: intersecting triangle pairs (range over seeds when they differ).",
+    "Box, cloud's cube: the same meshes scored against the cube the authors' cloud lies on "
+    "(fitted to it: side 99.99 mm, centre 0.235 mm from the origin), which the paper's figures "
+    "imply was its truth: the cube at the origin scores 0.12 mm against that cube.",
 )
 NOTES2 = (
     "The paper gives this grid only as a figure (Fig. 13, no numbers); its Table 4 has "
@@ -198,6 +213,8 @@ NOTES3 = (
     "triangles, so the scanned mesh's own PM cannot be recomputed).",
 )
 NOTES4 = (
+    "Box, cloud's cube: the same meshes against the cube the authors' cloud lies on (see "
+    "Experiment 1).",
     "paper: Table 4 (iMG column). The authors' noised box file does not follow the paper's "
     "uniform noise (about 26 % of points moved, std about 3 mm); shown for reference.",
 )
@@ -220,6 +237,11 @@ def experiment1(r: Runner, shapes: Sequence[bd.Shape], sizes: Sequence[int]) -> 
                 seconds = _stat(runs, st, "seconds", 1)
                 row = (label, st, _stat(runs, st), bd.paper_cell(paper), *stats, seconds)
                 rows.append((*row, _si(runs, st), f"{floor[s.name]:.2f}" if i == 0 else ""))
+            if s.aligned_truth_vertices is not None:
+                papers = [row[3] for row in rows[-len(STAGES):]]
+                for i, st in enumerate(STAGES):
+                    label = f"{bd.LABELS[s.name]}, cloud's cube" if i == 0 else ""
+                    rows.append((label, st, _stat(runs, st, "pm_aligned"), papers[i], *("",) * 5))
         title = f"Experiment 1: clean simulation data, {n:,} reference vertices"
         out.append(bd.Section(title, HEAD1, tuple(rows), NOTES1))
     return out
@@ -272,6 +294,13 @@ def experiment4(
             bd.paper_cell(t.get(s.name)) for t in (bd.PAPER_TABLE4_CLEAN, bd.PAPER_TABLE4_NOISY)
         ]
         rows.append((bd.LABELS[s.name], clean, paper[0], dirty, paper[1]))
+        if s.aligned_truth_vertices is not None:
+            aligned = [
+                _stat(r.run(s, c, pts, n), "fine", "pm_aligned")
+                for c, pts in ((CLEAN, s.points), (_cond(d, sg), noisy(s, d, sg, data_seed)))
+            ]
+            rows.append((f"{bd.LABELS[s.name]}, cloud's cube", aligned[0], paper[0],
+                         aligned[1], paper[1]))
     authors = bd.load_authors_noisy_box(data_dir)
     box = next((s for s in shapes if s.name == "box"), None)
     if authors is not None and box is not None:

@@ -14,6 +14,12 @@ The paper's protocol (``../shared/paper/img-paper.tex``, section "Experiment"):
   8-vertex ``box100.stl``: the PM's truth->mesh term averages over the ground truth's
   *vertices*, and with 8 corners it would measure the mesh only at the corners. Both files are the
   same surface, so the mesh->truth term is identical.
+- The authors' box cloud lies on an axis-aligned cube of side 99.99 mm centred 0.235 mm from the
+  origin, so the cube at the origin scores PM 0.12 mm against a perfect copy of the cloud's cube,
+  more than the paper's coarse and fine figures (0.10, 0.11). The paper's truth was evidently the
+  cube its cloud lies on. The box is therefore also scored against that cube
+  (``Shape.aligned_truth_vertices``, fitted by ``fit_axis_box``); the tables keep the cube at the
+  origin as the main figure, as ``../shared/benchmarks/README.md`` asks.
 - Noise: a fraction delta of the points, chosen at random, gets uniform noise in [-sigma, sigma] mm
   added to each coordinate.
 
@@ -86,6 +92,9 @@ class Shape:
     """(F, 3) int64 ground-truth triangles."""
     source: str
     """Where it came from, for the report."""
+    aligned_truth_vertices: np.ndarray | None = None
+    """(V, 3) the truth moved and scaled onto the cube the input cloud lies on (same faces), when
+    the two differ (the authors' box); None otherwise."""
 
 
 def default_data_dir(repo_root: Path | None = None) -> Path:
@@ -200,12 +209,34 @@ def load_shape(name: str, data_dir: Path | None, n_points: int = 2500, data_seed
         source = truth_file
         if points_file:
             pts = read_points(data_dir / points_file)
-            return Shape(name, pts, v, f, f"{points_file} vs {truth_file}")
+            centre, sides = fit_axis_box(pts)
+            lo, hi = v.min(axis=0), v.max(axis=0)
+            aligned = centre + (v - (lo + hi) / 2.0) * (sides / (hi - lo))
+            return Shape(name, pts, v, f, f"{points_file} vs {truth_file}", aligned)
     else:
         known = ", ".join(PAPER_SHAPES + PROCEDURAL_SHAPES)
         raise InputError(f"unknown benchmark shape {name!r}; use {known}")
     idx = farthest_point_subset(v, n_points, data_rng(data_seed, name))
     return Shape(name, v[idx], v, f, source)
+
+
+def fit_axis_box(points: np.ndarray, band: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """Centre (3,) and side lengths (3,) of the axis-aligned box whose faces ``points`` (N, 3)
+    lie on: per axis, the median coordinate of the points within ``band`` of each extreme (the
+    median: the band also holds the neighbouring faces' points next to the edges).
+
+    Meant for clean clouds of a box (the authors' box cloud gives sides 99.99 mm and centre
+    (-0.093, 0.207, 0.060) mm); a noisy cloud's extremes are its outliers.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] < 6:
+        raise InputError(f"fitting a box needs (N >= 6, 3) points, got shape {p.shape}")
+    lo_hi = np.empty((2, 3))
+    for k in range(3):
+        x = p[:, k]
+        lo_hi[0, k] = np.median(x[x <= x.min() + band])
+        lo_hi[1, k] = np.median(x[x >= x.max() - band])
+    return lo_hi.mean(axis=0), lo_hi[1] - lo_hi[0]
 
 
 def load_scan_box(data_dir: Path | None) -> Shape | None:

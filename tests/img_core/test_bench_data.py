@@ -101,8 +101,27 @@ def test_paper_shapes_have_the_paper_sizes_and_point_counts():
     assert box.truth_vertices.shape[0] == 6146  # welded box100_fine.stl
     assert np.ptp(box.truth_vertices, axis=0) == pytest.approx([100.0] * 3)
     assert point_to_mesh(box.points, box.truth_vertices, box.truth_faces).mean() < 0.5
+    # The authors' cloud lies on a cube 0.235 mm off the truth's: its own cube is the aligned truth.
+    aligned = box.aligned_truth_vertices
+    offset = (aligned.min(0) + aligned.max(0)) / 2
+    assert np.linalg.norm(offset) == pytest.approx(0.235, abs=0.002)
+    assert point_to_mesh(box.points, aligned, box.truth_faces).mean() < 0.01
+    assert rabbit.aligned_truth_vertices is None and maxp.aligned_truth_vertices is None
     scan = bd.load_scan_box(DATA)
     assert scan is not None and scan.points.shape == (2621, 3)
+
+
+def test_fit_axis_box_recovers_a_moved_box_from_points_on_its_faces():
+    rng = np.random.default_rng(3)
+    sides, centre = np.array([40.0, 30.0, 20.0]), np.array([1.5, -0.7, 0.25])
+    u = rng.uniform(-0.5, 0.5, size=(3000, 3))
+    axis = rng.integers(3, size=3000)
+    u[np.arange(3000), axis] = rng.choice([-0.5, 0.5], size=3000)  # each point on a face
+    got_centre, got_sides = bd.fit_axis_box(u * sides + centre)
+    np.testing.assert_allclose(got_centre, centre, atol=1e-9)
+    np.testing.assert_allclose(got_sides, sides, atol=1e-9)
+    with pytest.raises(InputError, match="fitting a box"):
+        bd.fit_axis_box(np.zeros((3, 3)))
 
 
 def test_scale_epochs_touches_only_epoch_fields():
