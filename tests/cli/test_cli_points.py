@@ -83,20 +83,10 @@ def test_bad_reference_size(tmp_path: Path, capsys: pytest.CaptureFixture[str]) 
     assert "10*n^2+2" in capsys.readouterr().err
 
 
-def _box_without_bottom(per_side: int = 20) -> np.ndarray:
-    """A 100 mm cube's faces as point grids, minus the middle of the bottom face (a turntable
-    scan's contact patch), in mm."""
-    g = ((np.arange(per_side) + 0.5) / per_side * 2 - 1) * 50.0
-    a, b = (x.ravel() for x in np.meshgrid(g, g))
-    p = np.concatenate([np.insert(np.c_[a, b], axis, side, axis=1)
-                        for axis in range(3) for side in (-50.0, 50.0)])
-    return p[~((p[:, 2] == -50.0) & (np.abs(p[:, :2]).max(axis=1) < 42.0))]
-
-
 @pytest.mark.slow
-def test_a_turntable_hole_is_spanned_flat_unless_disabled(tmp_path: Path) -> None:
+def test_a_turntable_hole_is_spanned_flat_unless_disabled(tmp_path: Path, holed_cube) -> None:
     cloud = tmp_path / "box.ply"
-    write_points_ply(cloud, _box_without_bottom())
+    write_points_ply(cloud, holed_cube(20, 50.0, 42.0))  # a 100 mm cube, mm
     g = np.linspace(-35.0, 35.0, 11)
     bottom = np.stack([*np.meshgrid(g, g), np.full((11, 11), -50.0)], axis=-1).reshape(-1, 3)
     meshes, filled = {}, {}

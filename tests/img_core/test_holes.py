@@ -22,20 +22,6 @@ def cube_mesh(frequency: int = 16) -> tuple[np.ndarray, np.ndarray]:
     return v / np.abs(v).max(axis=1, keepdims=True), f
 
 
-def cube_points(per_side: int) -> np.ndarray:
-    """A grid of points on each face of the cube, none in the middle of the bottom face."""
-    g = (np.arange(per_side) + 0.5) / per_side * 2 - 1
-    a, b = (x.ravel() for x in np.meshgrid(g, g))
-    faces = []
-    for axis in range(3):
-        for side in (-1.0, 1.0):
-            p = np.insert(np.c_[a, b], axis, side, axis=1)
-            faces.append(p)
-    p = np.concatenate(faces)
-    in_hole = (p[:, 2] == -1.0) & (np.abs(p[:, :2]).max(axis=1) < HOLE)
-    return p[~in_hole]
-
-
 def dented(v: np.ndarray) -> np.ndarray:
     """The bottom face pushed into the cube inside the hole (from 0.15 inside its edge, so that
     the rim stays flat), deepest (0.22) at its centre."""
@@ -57,9 +43,9 @@ def test_harmonic_fill_spans_a_planar_rim_with_a_plane():
     assert np.abs(out[free, :2]).max() < 1.0  # the filled vertices stay inside the rim
 
 
-def test_a_dented_turntable_hole_is_filled_flat_and_the_rest_is_untouched():
+def test_a_dented_turntable_hole_is_filled_flat_and_the_rest_is_untouched(holed_cube):
     v, f = cube_mesh()
-    points = cube_points(24)
+    points = holed_cube(24, 1.0, HOLE)
     mesh = dented(v)
     res = fill_holes(mesh, f, points, point_spacing(points), HoleConfig())
     assert res.holes == 1
@@ -94,13 +80,13 @@ def test_a_missing_cap_is_left_alone_but_filled_when_the_mesh_dents_into_it():
     assert strict.holes == 0  # a rim made of a coarse mesh's vertices is not flat to 1 %
 
 
-def test_flatness_and_the_fill_options():
+def test_flatness_and_the_fill_options(holed_cube):
     rng = np.random.default_rng(2)
     plane = np.c_[rng.uniform(-1, 1, (50, 2)), np.zeros(50)]
     assert flatness(plane) < 1e-12
     assert flatness(rng.normal(size=(500, 3))) > 0.8
     v, f = cube_mesh(8)
-    points = cube_points(16)
+    points = holed_cube(16, 1.0, HOLE)
     mesh = dented(v)
     off = fill_holes(mesh, f, points, point_spacing(points), replace(HoleConfig(), enabled=False))
     np.testing.assert_array_equal(off.vertices, mesh)

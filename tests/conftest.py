@@ -1,0 +1,25 @@
+"""Fixtures shared by the test folders."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import pytest
+
+
+def _holed_cube(per_side: int, half: float, hole: float) -> np.ndarray:
+    """(N, 3) a grid of ``per_side`` x ``per_side`` points on each face of the cube
+    [-half, half]^3, none on the bottom face (z = -half) where |x|, |y| < ``hole``: the contact
+    patch of a turntable scan."""
+    g = ((np.arange(per_side) + 0.5) / per_side * 2 - 1) * half
+    a, b = (x.ravel() for x in np.meshgrid(g, g))
+    p = np.concatenate([np.insert(np.c_[a, b], axis, side, axis=1)
+                        for axis in range(3) for side in (-half, half)])
+    return p[~((p[:, 2] == -half) & (np.abs(p[:, :2]).max(axis=1) < hole))]
+
+
+@pytest.fixture
+def holed_cube() -> Callable[[int, float, float], np.ndarray]:
+    """``holed_cube(per_side, half, hole)``: a cube's face grids with a hole in the bottom."""
+    return _holed_cube
