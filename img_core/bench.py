@@ -205,6 +205,8 @@ NOTES2 = (
     "The paper gives this grid only as a figure (Fig. 13, no numbers); its Table 4 has "
     "δ=40 % σ=3 mm at 2,562 vertices: rabbit 0.56, Max Planck 0.58, box 1.21 mm.",
     "Noise: δ % of the points (seeded) get U[-σ, σ] mm per coordinate.",
+    "Box, cloud's cube: the same meshes against the cube the authors' cloud lies on (see "
+    "Experiment 1).",
 )
 HEAD3 = ("Ref. vertices", *STAGES, "paper iMG", "paper scanned mesh", "points→cube", "self-int.")
 NOTES3 = (
@@ -255,10 +257,14 @@ def experiment2(
     for n in sizes:
         rows = []
         for s in shapes:
-            cells = [_stat(r.run(s, CLEAN, s.points, n), "fine")]
-            for d, sg in bd.NOISE_GRID:
-                cells.append(_stat(r.run(s, _cond(d, sg), noisy(s, d, sg, data_seed), n), "fine"))
-            rows.append((bd.LABELS[s.name], *cells))
+            runs = [r.run(s, CLEAN, s.points, n)]
+            runs += [
+                r.run(s, _cond(d, sg), noisy(s, d, sg, data_seed), n) for d, sg in bd.NOISE_GRID
+            ]
+            rows.append((bd.LABELS[s.name], *(_stat(x, "fine") for x in runs)))
+            if s.aligned_truth_vertices is not None:
+                label = f"{bd.LABELS[s.name]}, cloud's cube"
+                rows.append((label, *(_stat(x, "fine", "pm_aligned") for x in runs)))
         title = f"Experiment 2: noisy simulation data, fine PM (mm), {n:,} reference vertices"
         out.append(bd.Section(title, heads, tuple(rows), NOTES2))
     return out
