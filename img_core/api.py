@@ -16,6 +16,7 @@ from img_core.errors import InputError
 from img_core.fine.blocks import point_spacing
 from img_core.global_map import global_mapping
 from img_core.holes import fill_holes
+from img_core.metrics import self_intersections
 from img_core.mlp import Progress
 from img_core.normalize import Normalization, check_points, fit_normalization
 from img_core.reference import ReferenceMesh, icosphere_reference
@@ -153,6 +154,11 @@ def generate(
 
     def filled(vertices: np.ndarray):
         fill = fill_holes(vertices, ref.faces, p, spacing, cfg.holes)
+        if fill.filled.size and self_intersections(fill.vertices, ref.faces) > self_intersections(
+            vertices, ref.faces
+        ):  # a fill that tangles the mesh is undone (iPhone scan, seed 1, after fine: 75 -> 77)
+            log.info("hole fill undone: it added self-intersections")
+            return vertices, 0, np.zeros_like(fill.hole_faces)
         return fill.vertices, int(fill.filled.size), fill.hole_faces
 
     t0 = time.perf_counter()

@@ -59,6 +59,13 @@ class HoleConfig:
     """Holes are filled only when the smallest over the largest standard deviation of their rim's
     vertices (principal axes) is below this: 0.04 for the box scan's bottom, 0.21-0.25 for the
     webs of the clean bunny's mesh."""
+    free_radius: float = 0.5
+    """In a hole that is filled, the vertices of its triangles and their neighbours are filled
+    in too when no point lies within this many spacings (the unsupported ones always are): the
+    mesh around a hole sags with it while points still lie within ``support``. iPhone box scan,
+    global mapping at 2,562 vertices, seeds 0 / 1 / 4, PM in mm: 1.382 / 1.418 / 1.610 with the
+    unsupported vertices alone (1.5 spacings), 1.331 / 1.307 / 1.377 at 0.5 spacings; the bottom
+    face's truth vertices 2.36 / 2.85 / 5.22 -> 1.72 / 1.65 / 2.52 mm from the mesh."""
 
 
 @dataclass(frozen=True)
@@ -173,15 +180,25 @@ def fill_holes(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray,
         return FillResult(v.copy(), np.zeros(0, np.int64), 0, in_hole)
     if not config.support > 0:
         raise InputError(f"hole support radius must be > 0 spacings, got {config.support}")
+    if not config.free_radius >= 0:
+        raise InputError(f"hole free_radius must be >= 0 spacings, got {config.free_radius}")
     tree = cKDTree(points)
     radius = config.support * spacing
     holes, free, centre = 0, np.zeros(v.shape[0], bool), v.mean(axis=0)
+    adjacency, loose = None, None
     for hole in find_holes(v, f, tree, radius):
         h = np.unique(f[hole])
         lone = unsupported(v[h], tree, radius)
         if lone.any() and is_table_hole(v[h[~lone]], v[h[lone]], centre, spacing, config):
+            if adjacency is None:
+                adjacency = graph_laplacian(f, v.shape[0]) != 0  # edges and the diagonal
+                loose = unsupported(v, tree, config.free_radius * spacing)
+            near = np.zeros(v.shape[0], bool)
+            near[h] = True
+            near = np.asarray(adjacency @ near).ravel()  # the hole's vertices and one ring
             holes += 1
             free[h[lone]] = True
+            free |= near & loose
             in_hole[hole] = True
     ids = np.flatnonzero(free)
     if ids.size == 0:

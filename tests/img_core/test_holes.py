@@ -73,9 +73,18 @@ def test_a_missing_cap_is_left_alone_but_filled_when_the_mesh_dents_into_it():
     inward = v.copy()
     inward[cap, 2] = -1.0 - inward[cap, 2]  # the cap mirrored into the sphere: a dent
     res = fill_holes(inward, f, points, spacing, HoleConfig())
-    assert res.holes == 1 and res.filled.size > 20
-    assert np.isin(res.filled, np.flatnonzero(cap)).all()
-    np.testing.assert_allclose(res.vertices[res.filled, 2], -0.5, atol=0.05)
+    assert res.holes == 1
+    in_cap = res.filled[cap[res.filled]]
+    assert in_cap.size == cap.sum()  # the whole dent
+    np.testing.assert_allclose(res.vertices[in_cap, 2], -0.5, atol=0.1)  # near the rim's plane
+    # Besides the dent, only a few vertices on its rim, with no point within free_radius.
+    rim = res.filled[~cap[res.filled]]
+    assert rim.size <= 8 and np.all(np.abs(v[rim, 2] + 0.5) < 0.02)
+    # With free_radius at the support radius only unsupported vertices are filled in, and the
+    # rim holds them on its plane.
+    tight = fill_holes(inward, f, points, spacing, HoleConfig(free_radius=1.5))
+    assert tight.filled.size > 20 and np.isin(tight.filled, np.flatnonzero(cap)).all()
+    np.testing.assert_allclose(tight.vertices[tight.filled, 2], -0.5, atol=0.05)
     strict = fill_holes(inward, f, points, spacing, HoleConfig(flatness=0.01))
     assert strict.holes == 0  # a rim made of a coarse mesh's vertices is not flat to 1 %
 
@@ -90,6 +99,8 @@ def test_flatness_and_the_fill_options(holed_cube):
     mesh = dented(v)
     off = fill_holes(mesh, f, points, point_spacing(points), replace(HoleConfig(), enabled=False))
     np.testing.assert_array_equal(off.vertices, mesh)
+    with pytest.raises(InputError, match="free_radius"):
+        fill_holes(mesh, f, points, point_spacing(points), HoleConfig(free_radius=-1.0))
     assert off.filled.size == 0
     far = fill_holes(mesh, f, points + 100.0, point_spacing(points), HoleConfig())
     np.testing.assert_array_equal(far.vertices, mesh)  # nothing supported: nothing to fill from
