@@ -152,18 +152,22 @@ def generate(
 
     spacing = point_spacing(p)
 
-    def filled(vertices: np.ndarray):
+    def filled(vertices: np.ndarray, last: bool):
         fill = fill_holes(vertices, ref.faces, p, spacing, cfg.holes)
-        if fill.filled.size and self_intersections(fill.vertices, ref.faces) > self_intersections(
-            vertices, ref.faces
-        ):  # a fill that tangles the mesh is undone (iPhone scan, seed 1, after fine: 75 -> 77)
-            log.info("hole fill undone: it added self-intersections")
+        # The last step's fill is undone when it tangles the mesh, as no step follows to untangle
+        # it (iPhone scan, seed 1, after fine: 75 -> 77 self-intersections). Undoing earlier
+        # fills too lost more than it saved: seed 3's global fill added some, and without it
+        # the fine mesh ended at 1.516 mm instead of 1.288.
+        if last and fill.filled.size and self_intersections(
+            fill.vertices, ref.faces
+        ) > self_intersections(vertices, ref.faces):
+            log.info("hole fill undone: it added self-intersections to the final mesh")
             return vertices, 0, np.zeros_like(fill.hole_faces)
         return fill.vertices, int(fill.filled.size), fill.hole_faces
 
     t0 = time.perf_counter()
     g = global_mapping(p, ref, cfg.global_map, cfg.sinkhorn, gen, dev, progress, low)
-    current, n_filled, holes = filled(g.vertices)
+    current, n_filled, holes = filled(g.vertices, names[-1] == "global")
     results.append(
         StageResult(
             "global", norm.invert(current), time.perf_counter() - t0, g.loss,
@@ -175,7 +179,7 @@ def generate(
         t0 = time.perf_counter()
         c = coarse_mapping(p, ref, current, cfg.coarse, cfg.sinkhorn, gen, rng, dev, progress,
                            low, skip_faces=holes)
-        current, n_filled, holes = filled(c.vertices)
+        current, n_filled, holes = filled(c.vertices, names[-1] == "coarse")
         results.append(
             StageResult(
                 "coarse", norm.invert(current), time.perf_counter() - t0, c.loss,
@@ -188,7 +192,7 @@ def generate(
 
         t0 = time.perf_counter()
         f = fine_mapping(p, ref, current, cfg.fine, cfg.sinkhorn, gen, dev, progress, low)
-        current, n_filled, _ = filled(f.vertices)
+        current, n_filled, _ = filled(f.vertices, True)
         results.append(
             StageResult(
                 "fine", norm.invert(current), time.perf_counter() - t0, f.loss,
