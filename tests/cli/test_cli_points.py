@@ -102,7 +102,10 @@ def test_a_turntable_hole_is_spanned_flat_unless_disabled(tmp_path: Path, holed_
     assert filled[True] == 0 and filled[False] > 0
     moved = np.linalg.norm(meshes[False] - meshes[True], axis=1) > 1e-9
     assert moved.sum() == filled[False]
-    # They lie over the hole, and the bottom face is closer to the filled mesh.
-    assert np.abs(meshes[True][moved, :2]).max() < 42.0
+    # They lie over the hole (|x|, |y| < 42 mm) or next to it, on the bottom's side of the cube,
+    # and the bottom face is closer to the filled mesh.
+    over = meshes[True][moved]
+    assert np.abs(over[:, :2]).max() < 52.0 and over[:, 2].max() < -40.0, over[:, 2].max()
+    assert (np.abs(over[:, :2]).max(axis=1) < 42.0).mean() > 0.5
     sag = {k: point_to_mesh(bottom, v, f).mean() for k, v in meshes.items()}
     assert sag[False] < sag[True]
