@@ -99,13 +99,11 @@ class Runner:
                 pm = metrics.pm_distance(
                     st.vertices, gen.faces, shape.truth_vertices, shape.truth_faces
                 )
-                aligned = (
-                    None
-                    if shape.aligned_truth_vertices is None
-                    else metrics.pm_distance(
+                aligned = None
+                if shape.aligned_truth_vertices is not None:
+                    aligned = float(metrics.pm_distance(
                         st.vertices, gen.faces, shape.aligned_truth_vertices, shape.truth_faces
-                    ).value
-                )
+                    ).value)
                 si = (
                     metrics.self_intersections(st.vertices, gen.faces)
                     if self.self_intersections
@@ -118,7 +116,7 @@ class Runner:
                     float(pm.truth_to_mesh),
                     st.seconds,
                     int(si),
-                    None if aligned is None else float(aligned),
+                    aligned,
                 )
                 log.info(
                     "  %-6s PM %.3f mm  %.1f s  self-int %d", st.name, pm.value, st.seconds, si
@@ -168,6 +166,19 @@ def _progress(task: str, done: int, total: int) -> None:
 def _stat(runs: Runs, stage: str, attr: str = "pm", digits: int = 2) -> str:
     values = [getattr(r[stage], attr) for r in runs if stage in r]
     return bd.mean_std([v for v in values if v is not None], digits)
+
+
+def _aligned_label(shape: bd.Shape) -> str:
+    """Row label of a shape scored against ``Shape.aligned_truth_vertices``."""
+    return f"{bd.LABELS[shape.name]}, cloud's cube"
+
+
+def _paper1(name: str, n: int, stage: str) -> str:
+    """The paper's Experiment 1 cell: Table 1 at 36,002 vertices, Table 4's fine at 2,562."""
+    paper = bd.PAPER_TABLE1.get(name, (None,) * 3)[STAGES.index(stage)] if n == 36002 else None
+    if n == 2562 and stage == "fine":
+        paper = bd.PAPER_TABLE4_CLEAN.get(name)
+    return bd.paper_cell(paper)
 
 
 def _si(runs: Runs, stage: str) -> str:
@@ -231,19 +242,16 @@ def experiment1(r: Runner, shapes: Sequence[bd.Shape], sizes: Sequence[int]) -> 
         for s in shapes:
             runs = r.run(s, CLEAN, s.points, n)
             for i, st in enumerate(STAGES):
-                paper = bd.PAPER_TABLE1.get(s.name, (None,) * 3)[i] if n == 36002 else None
-                if n == 2562 and st == "fine":
-                    paper = bd.PAPER_TABLE4_CLEAN.get(s.name)
                 label = bd.LABELS[s.name] if i == 0 else ""
                 stats = [_stat(runs, st, a) for a in ("mesh_to_truth", "truth_to_mesh")]
                 seconds = _stat(runs, st, "seconds", 1)
-                row = (label, st, _stat(runs, st), bd.paper_cell(paper), *stats, seconds)
+                row = (label, st, _stat(runs, st), _paper1(s.name, n, st), *stats, seconds)
                 rows.append((*row, _si(runs, st), f"{floor[s.name]:.2f}" if i == 0 else ""))
             if s.aligned_truth_vertices is not None:
-                papers = [row[3] for row in rows[-len(STAGES):]]
                 for i, st in enumerate(STAGES):
-                    label = f"{bd.LABELS[s.name]}, cloud's cube" if i == 0 else ""
-                    rows.append((label, st, _stat(runs, st, "pm_aligned"), papers[i], *("",) * 5))
+                    label = _aligned_label(s) if i == 0 else ""
+                    rows.append((label, st, _stat(runs, st, "pm_aligned"),
+                                 _paper1(s.name, n, st), *("",) * 5))
         title = f"Experiment 1: clean simulation data, {n:,} reference vertices"
         out.append(bd.Section(title, HEAD1, tuple(rows), NOTES1))
     return out
@@ -263,8 +271,7 @@ def experiment2(
             ]
             rows.append((bd.LABELS[s.name], *(_stat(x, "fine") for x in runs)))
             if s.aligned_truth_vertices is not None:
-                label = f"{bd.LABELS[s.name]}, cloud's cube"
-                rows.append((label, *(_stat(x, "fine", "pm_aligned") for x in runs)))
+                rows.append((_aligned_label(s), *(_stat(x, "fine", "pm_aligned") for x in runs)))
         title = f"Experiment 2: noisy simulation data, fine PM (mm), {n:,} reference vertices"
         out.append(bd.Section(title, heads, tuple(rows), NOTES2))
     return out
@@ -305,8 +312,7 @@ def experiment4(
                 _stat(r.run(s, c, pts, n), "fine", "pm_aligned")
                 for c, pts in ((CLEAN, s.points), (_cond(d, sg), noisy(s, d, sg, data_seed)))
             ]
-            rows.append((f"{bd.LABELS[s.name]}, cloud's cube", aligned[0], paper[0],
-                         aligned[1], paper[1]))
+            rows.append((_aligned_label(s), aligned[0], paper[0], aligned[1], paper[1]))
     authors = bd.load_authors_noisy_box(data_dir)
     box = next((s for s in shapes if s.name == "box"), None)
     if authors is not None and box is not None:

@@ -99,9 +99,9 @@ def test_flatness_and_the_fill_options(holed_cube):
     mesh = dented(v)
     off = fill_holes(mesh, f, points, point_spacing(points), replace(HoleConfig(), enabled=False))
     np.testing.assert_array_equal(off.vertices, mesh)
+    assert off.filled.size == 0
     with pytest.raises(InputError, match="free_radius"):
         fill_holes(mesh, f, points, point_spacing(points), HoleConfig(free_radius=-1.0))
-    assert off.filled.size == 0
     far = fill_holes(mesh, f, points + 100.0, point_spacing(points), HoleConfig())
     np.testing.assert_array_equal(far.vertices, mesh)  # nothing supported: nothing to fill from
     with pytest.raises(InputError, match="support"):
