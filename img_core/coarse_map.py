@@ -13,6 +13,7 @@ from img_core.local_frames import LocalFrame, local_frame, weighted_fusion
 from img_core.metrics import pm_distance_to_points
 from img_core.mlp import BatchedMLP, FixedTargets, Progress, pad_sets, train_fixed
 from img_core.reference import ReferenceMesh
+from img_core.relax import relax_tangential
 from img_core.sampling import lloyd_samples
 from img_core.sinkhorn import SinkhornConfig, match_batched
 
@@ -54,6 +55,22 @@ class CoarseConfig:
     (``make demo``) R2 was farther from it than R1: 0.44 against 0.34 mm, with 87 new
     self-intersections. It does not fire on the iPhone box scan, where R2 fits the scan's
     points better but the cube worse (1.56 against 1.41 mm)."""
+    dense_vertices: int = 10_000
+    """Reference meshes with at least this many vertices train both passes ``dense_factor``
+    times longer: a dense mesh holds the detail of the longer fit once ``relax_iterations``
+    has undone the folds it brings. Box at 36,002 vertices, seed 0, PM against the cube its
+    cloud lies on (R2 / R3), 100 + 60 -> 200 + 120 steps, both relaxed: 0.121 / 0.028 -> 0.096 /
+    0.027 mm; at 2,562 vertices the longer fit made R3 no closer (box 0.142 -> 0.144, bunny
+    0.194 -> 0.204, Max Planck 0.117 -> 0.114 mm) and took 10 s more."""
+    dense_factor: float = 2.0
+    """Step multiplier of both passes on dense reference meshes (see ``dense_vertices``)."""
+    relax_iterations: int = 20
+    """Tangential relaxation of R2 (:mod:`img_core.relax`) at 36,002 vertices; scaled with the
+    vertex count (about 4 at 2,562), so that it reaches as far across the surface at every
+    resolution. 0: none. At 2,562 vertices, 50 iterations moved vertices far enough to cut
+    corners (Max Planck R2 0.204 -> 0.224 mm)."""
+    relax_step: float = 0.5
+    """Fraction of the tangential Laplacian move taken per relaxation iteration, in (0, 1]."""
     residual: bool = True
     """Each MLP learns the displacement of its local mesh from R1 (output added to the unenlarged
     input, last layer zeroed so training starts at R1) instead of its position; it converges in
@@ -70,6 +87,27 @@ class CoarseResult:
     """Local meshes that had enough points to train."""
     kept_r1: bool = False
     """R2 was no closer to the cloud than R1, so R1 was returned (``keep_better``)."""
+    epochs: tuple[int, int] = (0, 0)
+    """Steps of the two passes that ran (see ``CoarseConfig.dense_vertices``)."""
+    relax_iterations: int = 0
+    """Tangential relaxation iterations applied to R2."""
+
+
+def pass_epochs(config: CoarseConfig, n_vertices: int) -> tuple[int, int]:
+    """Steps of the two training passes for a reference mesh of ``n_vertices``."""
+    factor = config.dense_factor if n_vertices >= config.dense_vertices else 1.0
+    return (max(1, round(config.epochs * factor)), max(1, round(config.refine_epochs * factor)))
+
+
+def relax_iterations(config: CoarseConfig, n_vertices: int) -> int:
+    """``config.relax_iterations`` (meant for 36,002 vertices) scaled to ``n_vertices``.
+
+    A diffusion over the edge graph reaches about edge * sqrt(iterations) across the surface,
+    and the edge length goes as 1 / sqrt(V): the same reach needs iterations in proportion to V.
+    """
+    if config.relax_iterations <= 0:
+        return 0
+    return max(1, round(config.relax_iterations * n_vertices / 36_002))
 
 
 @dataclass(frozen=True)
@@ -115,6 +153,7 @@ def coarse_mapping(
     displacement across.
     """
     local = reference.coarse
+    epochs, refine_epochs = pass_epochs(config, r1.shape[0])
     nearest, clouds = split_cloud(points, r1, local.members)
     weight_of = []
     for i in range(len(local)):
@@ -168,7 +207,7 @@ def coarse_mapping(
     if config.residual:
         model.zero_output()
     train_fixed(
-        model, FixedTargets(inputs, targets_from(points), loss_w), config.epochs, config.lr,
+        model, FixedTargets(inputs, targets_from(points), loss_w), epochs, config.lr,
         progress, "coarse", config.lr_final,
     )
     # Second pass: targets are the weighted fusion of all MLPs' outputs for each point.
@@ -184,10 +223,12 @@ def coarse_mapping(
         points,
     )
     final = train_fixed(
-        model, FixedTargets(inputs, targets_from(fused_points), loss_w), config.refine_epochs,
+        model, FixedTargets(inputs, targets_from(fused_points), loss_w), refine_epochs,
         config.lr, progress, "coarse (fused targets)", config.lr_final,
     )
     vertices = _fuse_vertices(model, patches, kept, reference, r1, config, as_t)
+    n_relax = relax_iterations(config, r1.shape[0])
+    vertices = relax_tangential(vertices, reference.faces, r1, n_relax, config.relax_step)
     kept_r1 = False
     if config.keep_better:
         after = pm_distance_to_points(vertices, reference.faces, points)
@@ -197,7 +238,8 @@ def coarse_mapping(
                      after, before)
             vertices, kept_r1 = r1.copy(), True
     return CoarseResult(vertices=vertices, loss=float(final.mean()), trained=len(patches),
-                        kept_r1=kept_r1)
+                        kept_r1=kept_r1, epochs=(epochs, refine_epochs),
+                        relax_iterations=n_relax)
 
 
 def _fuse_vertices(model, patches, kept, reference, r1, config, as_t) -> np.ndarray:

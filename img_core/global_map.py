@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from img_core.errors import InputError
+from img_core.mesh_ops import vertex_normals
 from img_core.mlp import BatchedMLP, FixedTargets, Progress, adam, train_fixed
 from img_core.reference import ReferenceMesh
 from img_core.sampling import fibonacci_sphere
@@ -62,17 +63,6 @@ class GlobalResult:
     restarts: int
     normal_agreement: float
     losses: tuple[float, ...]
-
-
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(V, 3) area-weighted unit vertex normals of a triangle mesh."""
-    tri = vertices[faces]
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    vn = np.zeros_like(vertices)
-    for k in range(3):
-        np.add.at(vn, faces[:, k], fn)
-    norm = np.linalg.norm(vn, axis=1, keepdims=True)
-    return vn / np.where(norm > 0, norm, 1.0)
 
 
 def normal_agreement(before: np.ndarray, after: np.ndarray, faces: np.ndarray) -> float:

@@ -36,7 +36,7 @@ from scipy.sparse.linalg import spsolve
 from scipy.spatial import cKDTree
 
 from img_core.errors import InputError
-from img_core.reference import mesh_edges
+from img_core.mesh_ops import graph_laplacian
 
 log = logging.getLogger(__name__)
 
@@ -77,15 +77,6 @@ class FillResult:
     holes: int
     hole_faces: np.ndarray
     """(F,) bool: the triangles of the filled holes (the next step samples none of them)."""
-
-
-def graph_laplacian(faces: np.ndarray, n_vertices: int) -> sp.csr_matrix:
-    """Uniform (combinatorial) Laplacian D - A of the edge graph of ``faces: (F, 3)``."""
-    e = mesh_edges(faces)
-    rows = np.concatenate([e[:, 0], e[:, 1]])
-    cols = np.concatenate([e[:, 1], e[:, 0]])
-    adj = sp.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(n_vertices, n_vertices))
-    return (sp.diags(np.asarray(adj.sum(axis=1)).ravel()) - adj).tocsr()
 
 
 def unsupported(x: np.ndarray, tree: cKDTree, radius: float) -> np.ndarray:

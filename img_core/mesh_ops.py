@@ -1,0 +1,55 @@
+"""Geometry of a triangle mesh on arrays: vertex normals, the edge graph's Laplacian, and the
+closest point on a surface."""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from img_core.reference import mesh_edges
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V, 3) area-weighted unit vertex normals of a triangle mesh."""
+    tri = vertices[faces]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    vn = np.zeros_like(vertices)
+    for k in range(3):
+        np.add.at(vn, faces[:, k], fn)
+    norm = np.linalg.norm(vn, axis=1, keepdims=True)
+    return vn / np.where(norm > 0, norm, 1.0)
+
+
+def graph_laplacian(faces: np.ndarray, n_vertices: int) -> sp.csr_matrix:
+    """Uniform (combinatorial) Laplacian D - A of the edge graph of ``faces: (F, 3)``."""
+    e = mesh_edges(faces)
+    rows = np.concatenate([e[:, 0], e[:, 1]])
+    cols = np.concatenate([e[:, 1], e[:, 0]])
+    adj = sp.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(n_vertices, n_vertices))
+    return (sp.diags(np.asarray(adj.sum(axis=1)).ravel()) - adj).tocsr()
+
+
+class SurfaceProjector:
+    """Closest points on a fixed triangle surface (Open3D ray-casting scene, float32).
+
+    Coordinates are centred on the surface's bounding-box centre first, which keeps float32
+    precise for surfaces far from the origin.
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
+        import open3d as o3d
+
+        self._o3d = o3d
+        v = np.asarray(vertices, np.float64)
+        self._centre = 0.5 * (v.min(axis=0) + v.max(axis=0))
+        self._scene = o3d.t.geometry.RaycastingScene()
+        self._scene.add_triangles(
+            o3d.core.Tensor((v - self._centre).astype(np.float32)),
+            o3d.core.Tensor(np.asarray(faces).astype(np.uint32)),
+        )
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) float64: the surface's closest point to each of ``points: (N, 3)``."""
+        query = self._o3d.core.Tensor((np.asarray(points) - self._centre).astype(np.float32))
+        closest = self._scene.compute_closest_points(query)["points"].numpy()
+        return closest.astype(np.float64) + self._centre
