@@ -158,34 +158,40 @@ def generate(
         # it (iPhone scan, seed 1, after fine: 75 -> 77 self-intersections). Undoing earlier
         # fills too lost more than it saved: seed 3's global fill added some, and without it
         # the fine mesh ended at 1.516 mm instead of 1.288.
-        if last and fill.filled.size and self_intersections(
-            fill.vertices, ref.faces
-        ) > self_intersections(vertices, ref.faces):
-            log.info("hole fill undone: it added self-intersections to the final mesh")
-            return vertices, 0, np.zeros_like(fill.hole_faces)
-        return fill.vertices, int(fill.filled.size), fill.hole_faces
+        # Returns the mesh, the vertices filled, the hole triangles and, where it was counted
+        # here, {"self_intersections": n} of the mesh returned (callers need not count again).
+        if last and fill.filled.size:
+            after = self_intersections(fill.vertices, ref.faces)
+            before = self_intersections(vertices, ref.faces)
+            if after > before:
+                log.info("hole fill undone: it added self-intersections to the final mesh")
+                return (vertices, 0, np.zeros_like(fill.hole_faces),
+                        {"self_intersections": before})
+            return fill.vertices, int(fill.filled.size), fill.hole_faces, \
+                {"self_intersections": after}
+        return fill.vertices, int(fill.filled.size), fill.hole_faces, {}
 
     t0 = time.perf_counter()
     g = global_mapping(p, ref, cfg.global_map, cfg.sinkhorn, gen, dev, progress, low)
-    current, n_filled, holes = filled(g.vertices, names[-1] == "global")
+    current, n_filled, holes, counted = filled(g.vertices, names[-1] == "global")
     results.append(
         StageResult(
             "global", norm.invert(current), time.perf_counter() - t0, g.loss,
             {"restarts": g.restarts, "normal_agreement": g.normal_agreement,
-             "init": cfg.global_map.init, "filled_vertices": n_filled},
+             "init": cfg.global_map.init, "filled_vertices": n_filled, **counted},
         )
     )
     if "coarse" in names:
         t0 = time.perf_counter()
         c = coarse_mapping(p, ref, current, cfg.coarse, cfg.sinkhorn, gen, rng, dev, progress,
                            low, skip_faces=holes)
-        current, n_filled, holes = filled(c.vertices, names[-1] == "coarse")
+        current, n_filled, holes, counted = filled(c.vertices, names[-1] == "coarse")
         results.append(
             StageResult(
                 "coarse", norm.invert(current), time.perf_counter() - t0, c.loss,
                 {"local_meshes_trained": c.trained, "kept_global": c.kept_r1,
                  "epochs": list(c.epochs), "relax_iterations": c.relax_iterations,
-                 "filled_vertices": n_filled},
+                 "filled_vertices": n_filled, **counted},
             )
         )
     if "fine" in names:
@@ -193,7 +199,7 @@ def generate(
 
         t0 = time.perf_counter()
         f = fine_mapping(p, ref, current, cfg.fine, cfg.sinkhorn, gen, dev, progress, low)
-        current, n_filled, _ = filled(f.vertices, True)
+        current, n_filled, _, counted = filled(f.vertices, True)
         results.append(
             StageResult(
                 "fine", norm.invert(current), time.perf_counter() - t0, f.loss,
@@ -203,6 +209,7 @@ def generate(
                     "loss_first_pass": f.loss_first, "kept_coarse": f.kept_r2,
                     "noise_spacings": f.noise, "skipped_noisy": f.skipped,
                     "outliers_left_out": f.outliers, "filled_vertices": n_filled,
+                    **counted,
                 },
             )
         )

@@ -57,18 +57,20 @@ class CoarseConfig:
     points better but the cube worse (1.56 against 1.41 mm)."""
     dense_vertices: int = 10_000
     """Reference meshes with at least this many vertices train both passes ``dense_factor``
-    times longer: a dense mesh holds the detail of the longer fit once ``relax_iterations``
-    has undone the folds it brings. Box at 36,002 vertices, seed 0, PM against the cube its
-    cloud lies on (R2 / R3), 100 + 60 -> 200 + 120 steps, both relaxed: 0.121 / 0.028 -> 0.096 /
-    0.027 mm; at 2,562 vertices the longer fit made R3 no closer (box 0.142 -> 0.144, bunny
-    0.194 -> 0.204, Max Planck 0.117 -> 0.114 mm) and took 10 s more."""
+    times longer: a dense mesh holds the detail of the longer fit once the relaxation
+    (``relax_iterations``) has undone the folds it brings. Box at 36,002 vertices, one R1
+    (seed 0), PM in mm against the cube its cloud lies on, R2 / R3: 100 + 60 steps 0.126 /
+    0.031; 200 + 120 steps 0.102 / 0.033 with 698 self-intersections in R3 (217 before), and
+    relaxed 0.099 / 0.029 with 29. At 2,562 vertices (relaxed 3 iterations) the longer fit left
+    R3 no better (box 0.142 -> 0.144, bunny 0.194 -> 0.204, Max Planck 0.117 -> 0.114) for 10 s
+    more, so it stays short there."""
     dense_factor: float = 2.0
     """Step multiplier of both passes on dense reference meshes (see ``dense_vertices``)."""
     relax_iterations: int = 20
-    """Tangential relaxation of R2 (:mod:`img_core.relax`) at 36,002 vertices; scaled with the
-    vertex count (about 4 at 2,562), so that it reaches as far across the surface at every
-    resolution. 0: none. At 2,562 vertices, 50 iterations moved vertices far enough to cut
-    corners (Max Planck R2 0.204 -> 0.224 mm)."""
+    """Tangential relaxation of R2 (:mod:`img_core.relax`, where it is measured) at 36,002
+    vertices, scaled with the vertex count (1 at 2,562) so that it reaches as far across the
+    surface at every resolution; 0: none. At 2,562 vertices 50 iterations moved the vertices
+    far enough to cut corners (Max Planck R2 0.204 -> 0.224 mm)."""
     relax_step: float = 0.5
     """Fraction of the tangential Laplacian move taken per relaxation iteration, in (0, 1]."""
     residual: bool = True

@@ -10,7 +10,7 @@ import pytest
 
 from capture.cli import main
 from img_core.io import read_mesh, write_points_ply
-from img_core.metrics import point_to_mesh
+from img_core.metrics import point_to_mesh, self_intersections
 from img_core.reference import icosphere_reference
 
 
@@ -98,6 +98,9 @@ def test_a_turntable_hole_is_spanned_flat_unless_disabled(tmp_path: Path, holed_
         meshes[bool(flag)], f = read_mesh(out / "mesh.ply")
         report = json.loads((out / "report.json").read_text())
         filled[bool(flag)] = report["stages"][0]["filled_vertices"]
+        # The count generate() made to weigh the last fill is the mesh's own.
+        assert report["stages"][0]["self_intersections"] == self_intersections(
+            meshes[bool(flag)], f)
     # Same seed, same R1: the fill moved exactly the vertices it reports, and only those.
     assert filled[True] == 0 and filled[False] > 0
     moved = np.linalg.norm(meshes[False] - meshes[True], axis=1) > 1e-9
