@@ -59,10 +59,7 @@ def mesh_report(generation, points: np.ndarray) -> dict[str, object]:
                 "cloud_to_mesh_mean": float(
                     metrics.point_to_mesh(points, s.vertices, faces).mean()
                 ),
-                # generate() counted them already where it weighed the last hole fill.
-                "self_intersections": int(s.details["self_intersections"])
-                if "self_intersections" in s.details
-                else int(metrics.self_intersections(s.vertices, faces)),
+                "self_intersections": s.self_intersections(faces),
                 **s.details,
             }
         )

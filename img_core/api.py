@@ -36,6 +36,12 @@ class StageResult:
     details: dict[str, object] = field(default_factory=dict)
     """Stage facts for the report (lengths such as the fine ``tau_e`` in input units)."""
 
+    def self_intersections(self, faces: np.ndarray) -> int:
+        """Intersecting triangle pairs of this stage's mesh: the count :func:`generate` made
+        when it weighed the stage's hole fill, or a new count."""
+        counted = self.details.get("self_intersections")
+        return int(self_intersections(self.vertices, faces) if counted is None else counted)
+
 
 @dataclass(frozen=True)
 class Generation:

@@ -104,11 +104,7 @@ class Runner:
                     aligned = float(metrics.pm_distance(
                         st.vertices, gen.faces, shape.aligned_truth_vertices, shape.truth_faces
                     ).value)
-                si = (
-                    metrics.self_intersections(st.vertices, gen.faces)
-                    if self.self_intersections
-                    else -1
-                )
+                si = st.self_intersections(gen.faces) if self.self_intersections else -1
                 per_stage[st.name] = StageMetrics(
                     st.name,
                     float(pm.value),

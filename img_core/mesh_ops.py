@@ -1,5 +1,5 @@
 """Geometry of a triangle mesh on arrays: vertex normals, the edge graph's Laplacian, and the
-closest point on a surface."""
+closest point on (and distance to) a surface."""
 
 from __future__ import annotations
 
@@ -29,8 +29,9 @@ def graph_laplacian(faces: np.ndarray, n_vertices: int) -> sp.csr_matrix:
     return (sp.diags(np.asarray(adj.sum(axis=1)).ravel()) - adj).tocsr()
 
 
-class SurfaceProjector:
-    """Closest points on a fixed triangle surface (Open3D ray-casting scene, float32).
+class Surface:
+    """Closest points on, and distances to, a fixed triangle surface (Open3D ray-casting scene,
+    float32).
 
     Coordinates are centred on the surface's bounding-box centre first, which keeps float32
     precise for surfaces far from the origin.
@@ -48,8 +49,14 @@ class SurfaceProjector:
             o3d.core.Tensor(np.asarray(faces).astype(np.uint32)),
         )
 
-    def __call__(self, points: np.ndarray) -> np.ndarray:
+    def _query(self, points: np.ndarray):
+        return self._o3d.core.Tensor((np.asarray(points) - self._centre).astype(np.float32))
+
+    def closest(self, points: np.ndarray) -> np.ndarray:
         """(N, 3) float64: the surface's closest point to each of ``points: (N, 3)``."""
-        query = self._o3d.core.Tensor((np.asarray(points) - self._centre).astype(np.float32))
-        closest = self._scene.compute_closest_points(query)["points"].numpy()
+        closest = self._scene.compute_closest_points(self._query(points))["points"].numpy()
         return closest.astype(np.float64) + self._centre
+
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        """(N,) float64: the distance of each of ``points: (N, 3)`` to the surface."""
+        return self._scene.compute_distance(self._query(points)).numpy().astype(np.float64)

@@ -10,6 +10,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from img_core.errors import InputError
+from img_core.mesh_ops import Surface
 
 log = logging.getLogger(__name__)
 
@@ -60,19 +61,10 @@ def point_to_mesh(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -
         (N,) float64 distances. Open3D computes in float32, so both are first centred on the
         mesh's bounding-box centre (keeps float32 precision for meshes far from the origin).
     """
-    import open3d as o3d
-
     points = _check_points("points", points)
     vertices = _check_points("vertices", vertices)
     faces = _check_faces("faces", faces, vertices.shape[0])
-    centre = 0.5 * (vertices.min(0) + vertices.max(0))
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(
-        o3d.core.Tensor((vertices - centre).astype(np.float32)),
-        o3d.core.Tensor(faces.astype(np.uint32)),
-    )
-    query = o3d.core.Tensor((points - centre).astype(np.float32))
-    return scene.compute_distance(query).numpy().astype(np.float64)
+    return Surface(vertices, faces).distance(points)
 
 
 def pm_distance(

@@ -34,7 +34,7 @@ from __future__ import annotations
 import numpy as np
 
 from img_core.errors import InputError
-from img_core.mesh_ops import SurfaceProjector, graph_laplacian, vertex_normals
+from img_core.mesh_ops import Surface, graph_laplacian, vertex_normals
 
 
 def relax_tangential(
@@ -61,11 +61,11 @@ def relax_tangential(
     faces = np.asarray(faces, np.int64)
     lap = graph_laplacian(faces, v.shape[0])
     degree = np.maximum(lap.diagonal(), 1.0)[:, None]
-    onto_surface = SurfaceProjector(v, faces)
+    surface = Surface(v, faces)
     out = v.copy()
     for _ in range(iterations):
         move = -(lap @ (out - rest)) / degree  # neighbours' mean displacement minus own
         n = vertex_normals(out, faces)
         move -= np.sum(move * n, axis=1, keepdims=True) * n
-        out = onto_surface(out + step * move)
+        out = surface.closest(out + step * move)
     return out

@@ -7,7 +7,7 @@ import pytest
 
 from img_core.coarse_map import CoarseConfig, pass_epochs, relax_iterations
 from img_core.errors import InputError
-from img_core.mesh_ops import SurfaceProjector, vertex_normals
+from img_core.mesh_ops import Surface, vertex_normals
 from img_core.metrics import self_intersections
 from img_core.reference import geodesic_icosphere
 from img_core.relax import relax_tangential
@@ -33,7 +33,7 @@ def test_relaxation_undoes_tangential_scatter_and_keeps_the_surface():
     assert after < 0.5 * before  # the scatter is smoothed towards the rest layout
     assert self_intersections(out, f) == 0
     # Every vertex lies on the input surface: within float32 of the scattered mesh's triangles.
-    on = SurfaceProjector(bunched, f)(out)
+    on = Surface(bunched, f).closest(out)
     assert np.abs(out - on).max() < 1e-5
     # ... which is a sphere, up to the chords of its (stretched) triangles.
     radius = np.linalg.norm(out, axis=1)
