@@ -119,39 +119,64 @@ def is_isomorphic(
     return bool(np.array_equal(_canonical_faces(faces), _canonical_faces(reference_faces)))
 
 
+def _size_levels(radius: np.ndarray) -> np.ndarray:
+    """(F,) level of each box: boxes within one level differ in radius by at most 2x (all
+    below half the median share the lowest level)."""
+    med = float(np.median(radius)) if len(radius) else 0.0
+    if not med > 0:
+        return np.zeros(len(radius), np.int64)
+    return np.floor(np.log2(np.maximum(radius, 0.5 * med) / med)).astype(np.int64)
+
+
+def _near_pairs(centre: np.ndarray, radius: np.ndarray, level: np.ndarray,
+                a: np.ndarray, b: np.ndarray | None) -> np.ndarray:
+    """(P, 2) pairs (i, j), i in ``a`` and j in ``b`` (None: i < j, both in ``a``), whose
+    centres are closer than the two radii's level maxima: a superset of the overlapping ones."""
+    groups_a = [a[level[a] == k] for k in np.unique(level[a])]
+    groups_b = groups_a if b is None else [b[level[b] == k] for k in np.unique(level[b])]
+    trees_a = [cKDTree(centre[g]) for g in groups_a]
+    trees_b = trees_a if b is None else [cKDTree(centre[g]) for g in groups_b]
+    out = []
+    for x, (ga, ta) in enumerate(zip(groups_a, trees_a)):
+        for y, (gb, tb) in enumerate(zip(groups_b, trees_b)):
+            reach = float(radius[ga].max() + radius[gb].max())
+            if b is None and y < x:
+                continue
+            if b is None and y == x:
+                ij = ta.query_pairs(reach, output_type="ndarray")
+                out.append(np.column_stack([ga[ij[:, 0]], ga[ij[:, 1]]]))
+                continue
+            m = ta.sparse_distance_matrix(tb, reach, output_type="ndarray")
+            out.append(np.column_stack([ga[m["i"]], gb[m["j"]]]))
+    return np.concatenate(out).astype(np.int64) if out else np.zeros((0, 2), np.int64)
+
+
 def overlapping_boxes(lo: np.ndarray, hi: np.ndarray,
                       queries: np.ndarray | None = None) -> np.ndarray:
     """(P, 2) pairs i < j of axis-aligned boxes (F, 3) that overlap.
 
-    Overlapping boxes have centres closer than the sum of their half-diagonals: a ball query
-    with twice the typical half-diagonal finds the pairs of ordinary boxes, and each of the few
-    large boxes (above the 99th percentile) queries its own radius, so one stretched triangle
-    does not blow up the query for all. With ``queries`` (Q,) only the pairs that hold one of
-    those boxes are returned (each queried box looks up its own radius plus the typical one,
-    and is paired with every large box directly).
+    Overlapping boxes have centres closer than the sum of their half-diagonals. The boxes are
+    binned by half-diagonal into levels that differ by 2x, and each pair of levels is one
+    fixed-radius search (the two levels' largest half-diagonals), so a few stretched triangles
+    do not widen the search for all. On the iPhone scan's coarse mesh (36,002 vertices, the
+    99th-percentile half-diagonal 3.4x the median) one search at twice the 99th percentile gave
+    10.8 M candidates for 0.47 M overlaps. With ``queries`` (Q,) only the pairs that hold one
+    of those boxes are returned.
     """
     centre, radius = 0.5 * (lo + hi), 0.5 * np.linalg.norm(hi - lo, axis=1)
-    cut = float(np.quantile(radius, 0.99))
-    tree = cKDTree(centre)
-    big = np.flatnonzero(radius > cut)
+    level = _size_levels(radius)
+    everything = np.arange(len(lo))
     if queries is None:
-        pairs = [tree.query_pairs(2.0 * cut, output_type="ndarray")]
-        for i in big:  # large box against ordinary ones (their radius is <= cut)
-            near = np.asarray(tree.query_ball_point(centre[i], radius[i] + cut), np.int64)
-            pairs.append(np.column_stack([np.full(len(near), i), near]))
-        bi, bj = np.triu_indices(len(big), 1)  # large against large, directly
-        pairs.append(np.column_stack([big[bi], big[bj]]))
+        pairs = _near_pairs(centre, radius, level, everything, None)
     else:
-        q = np.asarray(queries, np.int64)
-        near = tree.query_ball_point(centre[q], radius[q] + cut)
-        rows = np.repeat(q, [len(n) for n in near])
-        cols = np.concatenate([np.asarray(n, np.int64) for n in near]) if len(q) else rows
-        pairs = [np.column_stack([rows, cols]),
-                 np.column_stack([np.repeat(q, len(big)), np.tile(big, len(q))])]
-    pairs = np.concatenate(pairs).astype(np.int64)
-    pairs = np.unique(np.sort(pairs[pairs[:, 0] != pairs[:, 1]], axis=1), axis=0)
-    i, j = pairs[:, 0], pairs[:, 1]
-    return pairs[np.all((lo[i] <= hi[j]) & (lo[j] <= hi[i]), axis=1)]
+        pairs = _near_pairs(centre, radius, level, np.unique(np.asarray(queries, np.int64)),
+                            everything)
+    i, j = pairs.min(axis=1), pairs.max(axis=1)
+    keep = (i != j) & np.all((lo[i] <= hi[j]) & (lo[j] <= hi[i]), axis=1)
+    # One int64 key per pair: a 1-D unique sorts in a fraction of the time of np.unique(axis=0)
+    # on (P, 2) rows.
+    key = np.unique(i[keep] * len(lo) + j[keep])
+    return np.column_stack([key // len(lo), key % len(lo)])
 
 
 def _candidate_pairs(tri: np.ndarray) -> np.ndarray:

@@ -140,3 +140,22 @@ def test_box_overlaps_match_brute_force_with_a_few_huge_boxes():
     hit = np.all((lo[:, None] <= hi[None]) & (lo[None] <= hi[:, None]), axis=2)
     i, j = np.nonzero(np.triu(hit, 1))
     assert found == set(zip(i.tolist(), j.tolist()))
+    queried = {tuple(p) for p in overlapping_boxes(lo, hi, np.array([3, 17, 17, 250])).tolist()}
+    assert queried == {p for p in found if {3, 17, 250} & set(p)}
+
+
+def test_box_overlaps_of_a_mesh_with_triangles_of_many_sizes_match_brute_force():
+    """Sizes spread over several 2x levels, degenerate boxes (points) and shared corners."""
+    from img_core.metrics import overlapping_boxes
+
+    rng = np.random.default_rng(8)
+    lo = rng.uniform(0, 4, (700, 3))
+    size = np.exp(rng.uniform(np.log(0.01), np.log(3.0), (700, 1))) * rng.uniform(0.2, 1, (700, 3))
+    size[:20] = 0.0
+    hi = lo + size
+    lo[20:30], hi[20:30] = hi[40:50], hi[40:50] + 0.1  # touching corners count as overlapping
+    found = {tuple(p) for p in overlapping_boxes(lo, hi).tolist()}
+    hit = np.all((lo[:, None] <= hi[None]) & (lo[None] <= hi[:, None]), axis=2)
+    i, j = np.nonzero(np.triu(hit, 1))
+    assert found == set(zip(i.tolist(), j.tolist()))
+    assert len(overlapping_boxes(np.zeros((0, 3)), np.zeros((0, 3)))) == 0
