@@ -59,6 +59,7 @@ log = logging.getLogger(__name__)
 
 _MASKED = -1.0e5  # potential of padded entries: their kernel entries are negligible
 _TINY = torch.finfo(torch.float32).tiny
+_WARM_TOLERANCE_FACTOR = 5.0  # a warm solve this far off its marginals is solved cold
 _KNN_EPS = 0.5  # approximate neighbours (within 1.5x the true distances) are enough here
 
 
@@ -312,6 +313,10 @@ def _iterate(
         if omega != 1.0 and relax is None:
             relax = torch.full((*a.shape[:-1], 1), omega, device=a.device)
         done += 1
+    if not (bool(torch.isfinite(u).all()) and bool(torch.isfinite(v).all())):
+        # The last iterations overflowed (no check follows them): the last finite scalings.
+        bad = ~(torch.isfinite(u).all(-1, keepdim=True) & torch.isfinite(v).all(-1, keepdim=True))
+        u, v = torch.where(bad, safe[0], u), torch.where(bad, safe[1], v)
     return u, v, done
 
 
@@ -617,6 +622,20 @@ def _assign_sparse(
     return choice
 
 
+def _finite(*tensors: torch.Tensor) -> bool:
+    return all(bool(torch.isfinite(t).all()) for t in tensors)
+
+
+def _converged(edges: _Edges, f: torch.Tensor, g: torch.Tensor, config: SinkhornConfig) -> bool:
+    """Whether a sparse solve's potentials are finite and its plan's row sums (1 per source)
+    are within ``WARM_TOLERANCE_FACTOR`` x ``config.tolerance`` on average."""
+    if not _finite(f, g):
+        return False
+    logp = ((f[edges.row] + g[edges.col] - edges.cost) / config.epsilon).clamp_(max=60.0)
+    rows = torch.zeros_like(f).index_add_(0, edges.row, logp.exp_())
+    return float((rows - 1.0).abs().mean()) <= _WARM_TOLERANCE_FACTOR * config.tolerance
+
+
 def _problem(
     x: torch.Tensor, y: torch.Tensor, config: SinkhornConfig
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -659,11 +678,12 @@ def match(
     with torch.no_grad():
         xb, yb, mx, my, scale = _problem(x, y, config)
         g0 = None
-        if warm is not None and warm.g.shape == (m,):
+        if warm is not None and warm.g.shape == (m,) and _finite(warm.g):
             ratio = warm.scale / float(scale[0])
             g0 = warm.g.to(device=y.device, dtype=torch.float32) * ratio**2
         elif warm is not None:
-            log.debug("warm start ignored: %d targets, state has %d", m, warm.g.shape[0])
+            log.debug("warm start ignored: %d targets, state has %d (%s)", m, warm.g.shape[0],
+                      "finite" if _finite(warm.g) else "not finite")
         if n * m <= config.dense_limit:
             if g0 is None:
                 epsilons = _schedule(config.epsilon_start, config.epsilon, config.scaling)
@@ -689,6 +709,13 @@ def match(
                 reused = warm.reused + 1
             else:
                 edges, f, g, iterations = _multiscale(xb[0], yb[0], g0, config)
+                reused = 0
+            if g0 is not None and not _converged(edges, f, g, config):
+                # A warm potential that does not fit the support can overflow float32 or stall
+                # (Max Planck: from the 15th global step on, every later solve inherited NaN
+                # potentials and the match fell back to nearest free targets). Solve cold.
+                log.debug("warm Sinkhorn solve did not converge; solving cold")
+                edges, f, g, iterations = _multiscale(xb[0], yb[0], None, config)
                 reused = 0
             index = _assign_sparse(edges, xb[0], yb[0], f, g, config.one_to_one)
             support = (edges.row, edges.col)

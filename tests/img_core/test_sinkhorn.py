@@ -153,6 +153,40 @@ def test_warm_start_with_other_target_count_is_ignored() -> None:
     assert torch.equal(match(x, other, warm=state).index, match(x, other).index)
 
 
+def _finite_state(state: SinkhornState) -> bool:
+    return bool(torch.isfinite(state.f).all() and torch.isfinite(state.g).all())
+
+
+def test_warm_start_that_overflows_is_solved_again_cold() -> None:
+    """A warm potential that does not fit the new support (here: noise of 50 x epsilon^-1 in
+    the exponents) overflows float32 at the final epsilon; the solve must still return finite
+    potentials and a near-optimal one-to-one match, or every later warm start inherits NaN."""
+    gen = torch.Generator().manual_seed(12)
+    y = _sphere(1200, gen) * torch.tensor([1.3, 1.0, 0.8])
+    x = _sphere(1200, gen)
+    config = SinkhornConfig(dense_limit=1000)
+    cold = match(x, y, config)
+    noisy = dataclasses.replace(
+        cold.state, g=cold.state.g + 0.05 * torch.randn(1200, generator=gen),
+        reused=config.support_reuse)  # no reuse left: the support is rebuilt, g0 kept
+    warm = match(x, y, config, noisy)
+    assert _finite_state(warm.state)
+    assert _is_permutation(warm.index, 1200)
+    assert warm.cost <= 1.05 * _exact_cost(x, y)
+
+
+def test_non_finite_warm_start_is_ignored() -> None:
+    gen = torch.Generator().manual_seed(13)
+    y = _sphere(1200, gen) * torch.tensor([1.3, 1.0, 0.8])
+    x = _sphere(1200, gen)
+    config = SinkhornConfig(dense_limit=1000)
+    cold = match(x, y, config)
+    broken = dataclasses.replace(cold.state, g=torch.full((1200,), float("nan")))
+    again = match(x, y, config, broken)
+    assert _finite_state(again.state)
+    assert torch.equal(again.index, cold.index)
+
+
 def test_scale_invariance_with_normalisation() -> None:
     gen = torch.Generator().manual_seed(11)
     x, y = _sphere(200, gen), _sphere(200, gen) * 1.3
