@@ -36,6 +36,13 @@ cost of the one-to-one match 1.002-1.033 x the exact Euclidean assignment):
   steps: bunny 0.68 -> 0.59 mm, box 0.44 -> 0.31 mm. Solving each rebuilt support cold
   matched closer still but trained worse (0.72 / 0.52 mm): consecutive matches that agree
   with each other matter more than exactness.
+* A warm solve is checked: when its potentials are not finite or its plan's row sums are off
+  by more than 5x ``tolerance`` on average, the problem is solved cold (about a third of the
+  rebuilt supports in global mapping). Unchecked, one overflowed warm solve (Max Planck,
+  2,562 vertices: step 15 of 800) handed NaN potentials to every later one, and the match
+  silently became the greedy nearest-free-target assignment, computed densely: 20 s of a 37-s
+  global stage. With the check, 2,562 vertices, 5 seeds: global mapping 23 s instead of 37-42,
+  the same PM on the clean shapes within their spread, the iPhone scan 1.30 -> 1.21 mm.
 * The match is the row argmax of the plan, then, when N <= M, a greedy fix-up makes it
   one-to-one: a target claimed by several sources keeps the one with the largest plan entry and
   the others take their best free target, repeated until no target is claimed twice (costs
