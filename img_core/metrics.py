@@ -139,9 +139,9 @@ def _near_pairs(centre: np.ndarray, radius: np.ndarray, level: np.ndarray,
     out = []
     for x, (ga, ta) in enumerate(zip(groups_a, trees_a)):
         for y, (gb, tb) in enumerate(zip(groups_b, trees_b)):
-            reach = float(radius[ga].max() + radius[gb].max())
             if b is None and y < x:
                 continue
+            reach = float(radius[ga].max() + radius[gb].max())
             if b is None and y == x:
                 ij = ta.query_pairs(reach, output_type="ndarray")
                 out.append(np.column_stack([ga[ij[:, 0]], ga[ij[:, 1]]]))

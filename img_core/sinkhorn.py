@@ -320,9 +320,10 @@ def _iterate(
         if omega != 1.0 and relax is None:
             relax = torch.full((*a.shape[:-1], 1), omega, device=a.device)
         done += 1
-    if not (bool(torch.isfinite(u).all()) and bool(torch.isfinite(v).all())):
-        # The last iterations overflowed (no check follows them): the last finite scalings.
-        bad = ~(torch.isfinite(u).all(-1, keepdim=True) & torch.isfinite(v).all(-1, keepdim=True))
+    # Problems whose last iterations overflowed (no check follows them) get their last finite
+    # scalings back.
+    bad = ~(torch.isfinite(u).all(-1, keepdim=True) & torch.isfinite(v).all(-1, keepdim=True))
+    if bool(bad.any()):
         u, v = torch.where(bad, safe[0], u), torch.where(bad, safe[1], v)
     return u, v, done
 
@@ -635,7 +636,7 @@ def _finite(*tensors: torch.Tensor) -> bool:
 
 def _converged(edges: _Edges, f: torch.Tensor, g: torch.Tensor, config: SinkhornConfig) -> bool:
     """Whether a sparse solve's potentials are finite and its plan's row sums (1 per source)
-    are within ``WARM_TOLERANCE_FACTOR`` x ``config.tolerance`` on average."""
+    are within ``_WARM_TOLERANCE_FACTOR`` x ``config.tolerance`` on average."""
     if not _finite(f, g):
         return False
     logp = ((f[edges.row] + g[edges.col] - edges.cost) / config.epsilon).clamp_(max=60.0)
