@@ -9,7 +9,9 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
+from img_core.errors import InputError
 from img_core.local_frames import LocalFrame, local_frame, weighted_fusion
+from img_core.mesh_ops import Surface
 from img_core.metrics import pm_distance_to_points
 from img_core.mlp import BatchedMLP, FixedTargets, Progress, pad_sets, train_fixed
 from img_core.reference import ReferenceMesh
@@ -73,10 +75,31 @@ class CoarseConfig:
     far enough to cut corners (Max Planck R2 0.204 -> 0.224 mm)."""
     relax_step: float = 0.5
     """Fraction of the tangential Laplacian move taken per relaxation iteration, in (0, 1]."""
+    closest_point_share: float = 0.5
+    """Share of each local MLP's loss on closest-point pairs, the rest on the paper's
+    Sinkhorn-matched Lloyd samples; 0: the paper's form.
+
+    A closest-point pair is a point of the local cloud and its closest point on R1: the MLP maps
+    that foot (input) onto the point (target). A one-to-one matching between the samples and an
+    independent set of points scatters along the surface by about a point spacing, so most of
+    each sample's pull is tangential noise that the fit averages out, and R2 stays off the cloud
+    (bunny at 36,002 vertices: its points lie 0.24 mm from R2 on average, 2.3 mm spacing). A
+    closest-point pair pulls only across the surface. The samples stay in the loss because feet
+    exist only where points are: alone (share 1) they left R2's unsupported parts to the MLPs'
+    extrapolation (bunny coarse PM 0.247 -> 0.272 mm). From the same R1s, 36,002 vertices,
+    coarse PM in mm at share 0 / 0.3 / 0.5 / 0.7: bunny seeds 0-2 0.247, 0.255, 0.259 / 0.281
+    (seed 0) / 0.235, 0.229, 0.246 / 0.226, 0.223, 0.246; box 0.166, 0.171, 0.166 / 0.162 /
+    0.152, 0.159, 0.160 / 0.164, 0.167, 0.170; Max Planck (seed 0) 0.149 / - / 0.143. It doubles
+    the pairs each step trains on (coarse stage 10.8 -> 14.9 s at 2,562 vertices)."""
     residual: bool = True
     """Each MLP learns the displacement of its local mesh from R1 (output added to the unenlarged
     input, last layer zeroed so training starts at R1) instead of its position; it converges in
     fewer steps. False: the paper's form (the position)."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.closest_point_share <= 1.0:
+            raise InputError("coarse closest_point_share must be in [0, 1], "
+                             f"got {self.closest_point_share}")
 
 
 @dataclass(frozen=True)
@@ -195,10 +218,23 @@ def coarse_mapping(
     matched = [p.point_ids[ix.cpu().numpy()] for p, ix in zip(patches, idx)]
     weights = [p.point_weights[np.searchsorted(p.point_ids, m)] for p, m in zip(patches, matched)]
 
-    inputs, mask = pad_sets([as_t(config.beta * p.samples) for p in patches])
-    counts = mask.sum(dim=1, keepdim=True).clamp(min=1)
-    loss_w = mask / counts
-    base, _ = pad_sets([as_t(p.samples if config.residual else 0 * p.samples) for p in patches])
+    # Training pairs per local mesh: (input on R1's local mesh, id of its target point, fusion
+    # weight, loss weight); the loss weights of each local mesh sum to 1.
+    share = config.closest_point_share
+    src = [p.samples for p in patches]
+    loss_share = [np.full(len(p.samples), 1.0 / len(p.samples)) for p in patches]
+    if share > 0:
+        feet = Surface(r1, reference.faces).closest(points)
+        src = [np.concatenate([x, p.frame.to_local(feet[p.point_ids])])
+               for x, p in zip(src, patches)]
+        matched = [np.concatenate([m, p.point_ids]) for p, m in zip(patches, matched)]
+        weights = [np.concatenate([w, p.point_weights]) for p, w in zip(patches, weights)]
+        loss_share = [np.concatenate([(1 - share) * w, np.full(len(p.point_ids),
+                                                               share / len(p.point_ids))])
+                      for w, p in zip(loss_share, patches)]
+    inputs, _ = pad_sets([as_t(config.beta * x) for x in src])
+    loss_w = pad_sets([as_t(w[:, None]) for w in loss_share])[0][..., 0]
+    base, _ = pad_sets([as_t(x if config.residual else 0 * x) for x in src])
 
     def targets_from(positions: np.ndarray) -> torch.Tensor:
         t, _ = pad_sets([as_t(p.frame.to_local(positions[m])) for p, m in zip(patches, matched)])

@@ -18,6 +18,7 @@ from img_core.global_map import (
     normal_agreement,
     principal_ellipsoid,
 )
+from img_core.mesh_ops import vertex_normals
 from img_core.metrics import point_to_mesh
 from img_core.mlp import BatchedMLP
 from img_core.reference import icosphere_reference
@@ -126,6 +127,29 @@ def test_coarse_mapping_brings_a_crude_r1_onto_the_cloud(small):
     after = point_to_mesh(points, out.vertices, ref.faces).mean()
     assert out.trained == len(ref.coarse)
     assert after < 0.6 * before
+
+
+def test_closest_point_pairs_pull_across_the_surface_not_along_it(small):
+    """The Sinkhorn-matched samples alone scatter R2 along the surface (a one-to-one match
+    between two samplings of it is off by about a spacing); with half the loss on the points'
+    closest-point pairs the vertices slide 3x less and R2 ends closer to the cloud (0.0039
+    against 0.0047 here)."""
+    ref, points, _ = small
+    r1 = principal_ellipsoid(points, ref.vertices)
+    normals = vertex_normals(r1, ref.faces)
+    fits = {}
+    for share in (0.0, 0.5):
+        out = coarse_mapping(
+            points, ref, r1, CoarseConfig(epochs=30, refine_epochs=15, closest_point_share=share),
+            SinkhornConfig(), torch.Generator().manual_seed(0), np.random.default_rng(0), CPU)
+        d = out.vertices - r1
+        along = d - (d * normals).sum(axis=1, keepdims=True) * normals
+        fits[share] = (np.linalg.norm(along, axis=1).mean(),
+                       point_to_mesh(points, out.vertices, ref.faces).mean())
+    assert fits[0.5][0] < 0.5 * fits[0.0][0]
+    assert fits[0.5][1] < fits[0.0][1]
+    with pytest.raises(InputError, match="closest_point_share"):
+        CoarseConfig(closest_point_share=1.5)
 
 
 def test_coarse_mapping_keeps_an_r1_it_cannot_improve():
