@@ -35,7 +35,10 @@ cost of the one-to-one match 1.002-1.033 x the exact Euclidean assignment):
   potential is only meaningful on the support it was solved on). Global mapping PM, 400
   steps: bunny 0.68 -> 0.59 mm, box 0.44 -> 0.31 mm. Solving each rebuilt support cold
   matched closer still but trained worse (0.72 / 0.52 mm): consecutive matches that agree
-  with each other matter more than exactness.
+  with each other matter more than exactness. That was measured while warm solves could go
+  NaN (see below); again at 28bafbd (800 steps, 2,562 vertices, seeds 0 / 1), cold on every
+  rebuild against the default: bunny 0.417 / 0.358 against 0.372 / 0.362 mm, box 0.233 /
+  0.312 against 0.238 / 0.270 mm.
 * A warm solve is checked: when its potentials are not finite or its plan's row sums are off
   by more than 5x ``tolerance`` on average, the problem is solved cold (about a third of the
   rebuilt supports in global mapping). Unchecked, one overflowed warm solve (Max Planck,
