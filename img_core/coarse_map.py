@@ -32,17 +32,21 @@ class CoarseConfig:
     5 as in the authors' demo for clean clouds; measured on the bunny at 2,562 vertices after
     global mapping at PM 0.71 mm: coarse PM 0.50 mm at 5 against 0.64 mm at 1."""
     epochs: int = 100
-    """Training steps of the first pass (targets: the local cloud)."""
-    refine_epochs: int = 60
-    """Training steps of the second pass (targets: the weight-fused outputs).
+    """Training steps (targets: the local cloud)."""
+    refine_epochs: int = 0
+    """Steps of the paper's second pass, whose targets are the weight-fused outputs of the
+    overlapping MLPs; 0 (default): no second pass.
 
-    Measured on the bunny from one R1 (PM 0.68 mm): 100 + 60 residual steps with cosine decay
-    0.35 mm in 59 s; the former 150 + 100 constant-rate steps of the position 0.37 mm in 87 s.
-    Longer runs give a closer R2 but not a closer R3: from 800-step R1s at 2,562 vertices,
-    300 + 200 steps took R2 from 0.195 / 0.204 / 0.323 (box / Max Planck / rabbit) to 0.184 /
-    0.173 / 0.299 mm, while R3 went from 0.143 / 0.119 / 0.191 to 0.148 / 0.119 / 0.221: the
-    longer fits bunch the vertices (edge-length variation 0.28 / 0.40 / 0.46 -> 0.34 / 0.44 /
-    0.65), which the fine stage cannot undo."""
+    The fused target of a point averages the outputs of every input matched to it: the
+    closest-point feet land on the point, the one-to-one matched samples scattered along the
+    surface around it, so the average sits off the point and retraining pulls R2 off the cloud.
+    Seed 0, from the same R1s, PM in mm of R2 / R3 (closest_point_share 0.5): at 36,002 vertices
+    200 + 120 steps gave rabbit 0.235 / 0.135, box 0.152 / 0.128, Max Planck 0.143 / 0.071;
+    200 + 0 gave 0.162 / 0.122, 0.132 / 0.126, 0.096 / 0.067, and the stage took 21 s instead of
+    31. Rabbit, R2 / R3: the second pass with the cloud as its targets 0.175 / 0.126; with the
+    feet's targets kept at the cloud 0.183 / 0.129; 320 + 0 steps 0.158 / 0.121 with 823
+    self-intersections (596 at 200 + 0). The fine stage dropped its second pass for the same
+    reason (``FineConfig.epochs_second``)."""
     lr: float = 1e-3
     """Adam learning rate at the start of each pass."""
     lr_final: float = 1e-4
@@ -58,7 +62,7 @@ class CoarseConfig:
     self-intersections. It does not fire on the iPhone box scan, where R2 fits the scan's
     points better but the cube worse (1.56 against 1.41 mm)."""
     dense_vertices: int = 10_000
-    """Reference meshes with at least this many vertices train both passes ``dense_factor``
+    """Reference meshes with at least this many vertices train ``dense_factor``
     times longer: a dense mesh holds the detail of the longer fit once the relaxation
     (``relax_iterations``) has undone the folds it brings. Box at 36,002 vertices, one R1
     (seed 0), PM in mm against the cube its cloud lies on, R2 / R3: 100 + 60 steps 0.126 /
@@ -67,7 +71,8 @@ class CoarseConfig:
     R3 no better (box 0.142 -> 0.144, bunny 0.194 -> 0.204, Max Planck 0.117 -> 0.114) for 10 s
     more, so it stays short there."""
     dense_factor: float = 2.0
-    """Step multiplier of both passes on dense reference meshes (see ``dense_vertices``)."""
+    """Step multiplier of the training (both passes, with a second) on dense reference meshes
+    (see ``dense_vertices``)."""
     relax_iterations: int = 20
     """Tangential relaxation of R2 (:mod:`img_core.relax`, where it is measured) at 36,002
     vertices, scaled with the vertex count (1 at 2,562) so that it reaches as far across the
@@ -75,7 +80,7 @@ class CoarseConfig:
     far enough to cut corners (Max Planck R2 0.204 -> 0.224 mm)."""
     relax_step: float = 0.5
     """Fraction of the tangential Laplacian move taken per relaxation iteration, in (0, 1]."""
-    closest_point_share: float = 0.5
+    closest_point_share: float = 0.7
     """Share of each local MLP's loss on closest-point pairs, the rest on the paper's
     Sinkhorn-matched Lloyd samples; 0: the paper's form.
 
@@ -83,20 +88,25 @@ class CoarseConfig:
     that foot (input) onto the point (target). A one-to-one matching between the samples and an
     independent set of points scatters along the surface by about a point spacing, so most of
     each sample's pull is tangential noise that the fit averages out, and R2 stays off the cloud
-    (bunny at 36,002 vertices: its points lie 0.24 mm from R2 on average, 2.3 mm spacing). A
+    (bunny at 36,002 vertices: its points lay 0.24 mm from R2 on average, 2.3 mm spacing). A
     closest-point pair pulls only across the surface. The samples stay in the loss because feet
     exist only where points are: alone (share 1) they left R2's unsupported parts to the MLPs'
-    extrapolation (bunny coarse PM 0.247 -> 0.272 mm). From the same R1s, 36,002 vertices,
-    coarse PM in mm at share 0 / 0.3 / 0.5 / 0.7: bunny seeds 0-2 0.247, 0.255, 0.259 / 0.281
-    (seed 0) / 0.235, 0.229, 0.246 / 0.226, 0.223, 0.246; box 0.166, 0.171, 0.166 / 0.162 /
-    0.152, 0.159, 0.160 / 0.164, 0.167, 0.170; Max Planck (seed 0) 0.149 / - / 0.143. It doubles
-    the pairs each step trains on (coarse stage 10.8 -> 14.9 s at 2,562 vertices)."""
+    extrapolation (bunny coarse PM 0.247 -> 0.272 mm, with the second pass). Without the second
+    pass (``refine_epochs``), seed 0 at 36,002 vertices, PM in mm of R2 / R3 at share 0.5 /
+    0.7 / 0.85: rabbit 0.162 / 0.122, 0.135 / 0.116, 0.135 / 0.115; box 0.132 / 0.126,
+    0.138 / 0.125, 0.137 / 0.124; Max Planck 0.096 / 0.067, 0.078 / 0.064, 0.078 / 0.065. At
+    2,562 vertices, share 0.5 with the second pass against 0.7 without: rabbit 0.310 / 0.200 ->
+    0.212 / 0.171, box 0.182 / 0.146 -> 0.160 / 0.139, Max Planck 0.176 / 0.106 -> 0.126 /
+    0.104. The pairs double what each step trains on."""
     residual: bool = True
     """Each MLP learns the displacement of its local mesh from R1 (output added to the unenlarged
     input, last layer zeroed so training starts at R1) instead of its position; it converges in
     fewer steps. False: the paper's form (the position)."""
 
     def __post_init__(self) -> None:
+        if self.epochs < 1 or self.refine_epochs < 0:
+            raise InputError("coarse epochs must be >= 1 and refine_epochs >= 0, got "
+                             f"{self.epochs} and {self.refine_epochs}")
         if not 0.0 <= self.closest_point_share <= 1.0:
             raise InputError("coarse closest_point_share must be in [0, 1], "
                              f"got {self.closest_point_share}")
@@ -113,7 +123,8 @@ class CoarseResult:
     kept_r1: bool = False
     """R2 was no closer to the cloud than R1, so R1 was returned (``keep_better``)."""
     epochs: tuple[int, int] = (0, 0)
-    """Steps of the two passes that ran (see ``CoarseConfig.dense_vertices``)."""
+    """Steps of the two passes that ran, 0 for a second pass that did not (see
+    ``CoarseConfig.dense_vertices`` and ``refine_epochs``)."""
     relax_iterations: int = 0
     """Tangential relaxation iterations applied to R2."""
 
@@ -121,7 +132,8 @@ class CoarseResult:
 def pass_epochs(config: CoarseConfig, n_vertices: int) -> tuple[int, int]:
     """Steps of the two training passes for a reference mesh of ``n_vertices``."""
     factor = config.dense_factor if n_vertices >= config.dense_vertices else 1.0
-    return (max(1, round(config.epochs * factor)), max(1, round(config.refine_epochs * factor)))
+    refine = max(1, round(config.refine_epochs * factor)) if config.refine_epochs > 0 else 0
+    return max(1, round(config.epochs * factor)), refine
 
 
 def relax_iterations(config: CoarseConfig, n_vertices: int) -> int:
@@ -244,26 +256,28 @@ def coarse_mapping(
                        hidden_dtype=hidden_dtype)
     if config.residual:
         model.zero_output()
-    train_fixed(
+    final = train_fixed(
         model, FixedTargets(inputs, targets_from(points), loss_w), epochs, config.lr,
         progress, "coarse", config.lr_final,
     )
-    # Second pass: targets are the weighted fusion of all MLPs' outputs for each point.
-    with torch.no_grad():
-        out = (model(inputs) + base).double().cpu().numpy()
-    rows = [(m, p.frame.to_global(out[b, : len(m)]), w)
-            for b, (p, m, w) in enumerate(zip(patches, matched, weights))]
-    fused_points = weighted_fusion(
-        points.shape[0],
-        np.concatenate([r[0] for r in rows]),
-        np.concatenate([r[1] for r in rows]),
-        np.concatenate([r[2] for r in rows]),
-        points,
-    )
-    final = train_fixed(
-        model, FixedTargets(inputs, targets_from(fused_points), loss_w), refine_epochs,
-        config.lr, progress, "coarse (fused targets)", config.lr_final,
-    )
+    if refine_epochs > 0:
+        # The paper's second pass: targets are the weighted fusion of all MLPs' outputs for
+        # each point (see ``CoarseConfig.refine_epochs`` for why it is off by default).
+        with torch.no_grad():
+            out = (model(inputs) + base).double().cpu().numpy()
+        rows = [(m, p.frame.to_global(out[b, : len(m)]), w)
+                for b, (p, m, w) in enumerate(zip(patches, matched, weights))]
+        fused_points = weighted_fusion(
+            points.shape[0],
+            np.concatenate([r[0] for r in rows]),
+            np.concatenate([r[1] for r in rows]),
+            np.concatenate([r[2] for r in rows]),
+            points,
+        )
+        final = train_fixed(
+            model, FixedTargets(inputs, targets_from(fused_points), loss_w), refine_epochs,
+            config.lr, progress, "coarse (fused targets)", config.lr_final,
+        )
     vertices = _fuse_vertices(model, patches, kept, reference, r1, config, as_t)
     n_relax = relax_iterations(config, r1.shape[0])
     vertices = relax_tangential(vertices, reference.faces, r1, n_relax, config.relax_step)

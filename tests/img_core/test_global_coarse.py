@@ -152,6 +152,25 @@ def test_closest_point_pairs_pull_across_the_surface_not_along_it(small):
         CoarseConfig(closest_point_share=1.5)
 
 
+def test_fused_second_pass_pulls_r2_off_the_cloud(small):
+    """The paper's second pass retrains on the weight-fused outputs; those average the feet's
+    outputs (on their points) with the samples' (scattered around them), so R2 ends farther
+    from the cloud than after the first pass alone (the default): 0.0023 against 0.0008 here,
+    seeds 0-2 alike."""
+    ref, points, _ = small
+    r1 = principal_ellipsoid(points, ref.vertices)
+    runs = {}
+    for refine in (0, 30):
+        out = coarse_mapping(
+            points, ref, r1, CoarseConfig(epochs=30, refine_epochs=refine), SinkhornConfig(),
+            torch.Generator().manual_seed(0), np.random.default_rng(0), CPU)
+        assert out.epochs == (30, refine)
+        runs[refine] = point_to_mesh(points, out.vertices, ref.faces).mean()
+    assert runs[0] < 0.6 * runs[30]
+    with pytest.raises(InputError, match="refine_epochs"):
+        CoarseConfig(refine_epochs=-1)
+
+
 def test_coarse_mapping_keeps_an_r1_it_cannot_improve():
     """R1 exactly on the sampled ellipsoid: a few high-rate steps only shake it, so R1 comes
     back unchanged; without the check the shaken mesh is returned."""

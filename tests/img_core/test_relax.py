@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -75,6 +77,9 @@ def test_coarse_schedule_scales_with_the_reference_resolution():
     assert relax_iterations(cfg, 2_562) == max(1, round(cfg.relax_iterations * 2_562 / 36_002))
     assert relax_iterations(cfg, 42) == 1
     assert relax_iterations(CoarseConfig(relax_iterations=0), 36_002) == 0
-    assert pass_epochs(cfg, 2_562) == (cfg.epochs, cfg.refine_epochs)
-    assert pass_epochs(cfg, 36_002) == (2 * cfg.epochs, 2 * cfg.refine_epochs)
-    assert pass_epochs(CoarseConfig(dense_factor=1.0), 36_002) == (cfg.epochs, cfg.refine_epochs)
+    assert pass_epochs(cfg, 2_562) == (cfg.epochs, 0)  # no second pass by default
+    assert pass_epochs(cfg, 36_002) == (2 * cfg.epochs, 0)
+    two = CoarseConfig(refine_epochs=60)
+    assert pass_epochs(two, 2_562) == (two.epochs, 60)
+    assert pass_epochs(two, 36_002) == (2 * two.epochs, 120)
+    assert pass_epochs(replace(two, dense_factor=1.0), 36_002) == (two.epochs, 60)
