@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -130,6 +130,13 @@ def check_stages(stages: Sequence[str]) -> tuple[str, ...]:
     return names
 
 
+def keep_final_fill(filled: int, unfilled: int, start: Callable[[], int]) -> bool:
+    """Whether the hole fill after the last step stays, from self-intersection counts: of the
+    filled and the unfilled output, and (called only when needed) of the step's input. It stays
+    unless it leaves more than both the unfilled output and the step's input have."""
+    return filled <= unfilled or filled <= start()
+
+
 def generate(
     points: np.ndarray,
     reference: ReferenceMesh | None = None,
@@ -158,18 +165,23 @@ def generate(
 
     spacing = point_spacing(p)
 
-    def filled(vertices: np.ndarray, last: bool):
+    def filled(vertices: np.ndarray, last: bool, start: np.ndarray | None):
         fill = fill_holes(vertices, ref.faces, p, spacing, cfg.holes)
-        # The last step's fill is undone when it tangles the mesh, as no step follows to untangle
-        # it (iPhone scan, seed 1, after fine: 75 -> 77 self-intersections). Undoing earlier
-        # fills too lost more than it saved: seed 3's global fill added some, and without it
-        # the fine mesh ended at 1.516 mm instead of 1.288.
+        # The last step's fill is undone when it tangles the mesh beyond both the step's output
+        # and its input (``start``; None: the sphere, which has none), as no step follows to
+        # untangle it. Undoing it whenever it added any cost more than it saved: on the iPhone
+        # scan at 36,002 vertices (seed 3) the fill after fine took 403 self-intersections to
+        # 406 (413 after coarse), and without it the unseen bottom sagged, PM 1.441 mm instead
+        # of 1.238. Undoing earlier fills too lost more than it saved: seed 3's global fill at
+        # 2,562 vertices added some, and without it the fine mesh ended at 1.516 mm, not 1.288.
         # Returns the mesh, the vertices filled, the hole triangles and, where it was counted
         # here, {"self_intersections": n} of the mesh returned (callers need not count again).
         if last and fill.filled.size:
             after = self_intersections(fill.vertices, ref.faces)
             before = self_intersections(vertices, ref.faces)
-            if after > before:
+            start_count = (lambda: 0) if start is None else (
+                lambda: self_intersections(start, ref.faces))
+            if not keep_final_fill(after, before, start_count):
                 log.info("hole fill undone: it added self-intersections to the final mesh")
                 return (vertices, 0, np.zeros_like(fill.hole_faces),
                         {"self_intersections": before})
@@ -179,7 +191,7 @@ def generate(
 
     t0 = time.perf_counter()
     g = global_mapping(p, ref, cfg.global_map, cfg.sinkhorn, gen, dev, progress, low)
-    current, n_filled, holes, counted = filled(g.vertices, names[-1] == "global")
+    current, n_filled, holes, counted = filled(g.vertices, names[-1] == "global", None)
     results.append(
         StageResult(
             "global", norm.invert(current), time.perf_counter() - t0, g.loss,
@@ -191,7 +203,7 @@ def generate(
         t0 = time.perf_counter()
         c = coarse_mapping(p, ref, current, cfg.coarse, cfg.sinkhorn, gen, rng, dev, progress,
                            low, skip_faces=holes)
-        current, n_filled, holes, counted = filled(c.vertices, names[-1] == "coarse")
+        current, n_filled, holes, counted = filled(c.vertices, names[-1] == "coarse", current)
         results.append(
             StageResult(
                 "coarse", norm.invert(current), time.perf_counter() - t0, c.loss,
@@ -205,7 +217,7 @@ def generate(
 
         t0 = time.perf_counter()
         f = fine_mapping(p, ref, current, cfg.fine, cfg.sinkhorn, gen, dev, progress, low)
-        current, n_filled, _, counted = filled(f.vertices, True)
+        current, n_filled, _, counted = filled(f.vertices, True, current)
         results.append(
             StageResult(
                 "fine", norm.invert(current), time.perf_counter() - t0, f.loss,

@@ -7,6 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from img_core.api import keep_final_fill
 from img_core.errors import InputError
 from img_core.fine.blocks import point_spacing
 from img_core.holes import HoleConfig, fill_holes, flatness, harmonic_fill
@@ -108,3 +109,16 @@ def test_flatness_and_the_fill_options(holed_cube):
         fill_holes(mesh, f, points, 0.1, HoleConfig(support=0.0))
     with pytest.raises(InputError, match="one entry per vertex"):
         harmonic_fill(mesh, f, np.zeros(3, bool))
+
+
+def test_the_last_fill_stays_unless_it_tangles_beyond_the_steps_input_and_output():
+    asked = []
+
+    def start(n):
+        return lambda: asked.append(n) or n
+
+    assert keep_final_fill(5, 5, start(0)) and not asked  # adds none: no need to count the input
+    assert keep_final_fill(406, 403, start(413))  # iPhone scan after fine, 36,002 V, seed 3
+    assert not keep_final_fill(77, 75, start(70))
+    assert not keep_final_fill(1, 0, start(0))  # global as the last step starts from the sphere
+    assert asked == [413, 70, 0]
