@@ -41,7 +41,9 @@ class ImgConfig:
 
 
 def scaled_epochs(config: ImgConfig, factor: float) -> ImgConfig:
-    """``config`` with every ``*epochs*`` field of every stage multiplied by ``factor`` (>= 1)."""
+    """``config`` with every ``*epochs*`` field of every stage multiplied by ``factor``.
+
+    Scaled counts stay at least 1, and a count of 0 (a pass that is off) stays 0."""
     if factor <= 0:
         raise InputError(f"epochs scale must be > 0, got {factor}")
     if factor == 1:
@@ -52,7 +54,7 @@ def scaled_epochs(config: ImgConfig, factor: float) -> ImgConfig:
         if not hasattr(sub, "__dataclass_fields__"):
             continue
         changes[part.name] = replace(sub, **{
-            f.name: max(1, round(getattr(sub, f.name) * factor))
+            f.name: max(1, round(getattr(sub, f.name) * factor)) if getattr(sub, f.name) > 0 else 0
             for f in fields(sub)
             if "epochs" in f.name and isinstance(getattr(sub, f.name), int)
         })

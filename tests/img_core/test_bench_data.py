@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -128,7 +129,10 @@ def test_scale_epochs_touches_only_epoch_fields():
     cfg = ImgConfig()
     small = scaled_epochs(cfg, 0.1)
     assert small.global_map.epochs == round(cfg.global_map.epochs * 0.1)
-    assert small.fine.epochs_second == max(1, round(cfg.fine.epochs_second * 0.1))
+    assert small.fine.epochs_second == 0 == cfg.fine.epochs_second  # a pass that is off stays off
+    assert small.coarse.refine_epochs == 0 == cfg.coarse.refine_epochs
+    two = replace(cfg, coarse=replace(cfg.coarse, refine_epochs=60))
+    assert scaled_epochs(two, 0.1).coarse.refine_epochs == 6
     assert small.coarse.lr == cfg.coarse.lr and small.sinkhorn == cfg.sinkhorn
     assert scaled_epochs(cfg, 0.0001).coarse.epochs == 1
     assert scaled_epochs(cfg, 1.0) is cfg
