@@ -151,8 +151,8 @@ def relax_iterations(config: CoarseConfig, n_vertices: int) -> int:
 class _Patch:
     frame: LocalFrame
     members: np.ndarray  # (n_v,) reference vertex ids
-    point_ids: np.ndarray  # (n,) ids into the cloud, ordered like the samples they matched
-    point_weights: np.ndarray  # (n,) fusion weight of each matched point's vertex
+    point_ids: np.ndarray  # (n,) ids into the cloud of the local cloud's points, sorted
+    point_weights: np.ndarray  # (n,) this local mesh's weight of each point's nearest vertex
     samples: np.ndarray  # (n, 3) local-frame samples on the (unenlarged) local mesh
 
 
@@ -228,10 +228,9 @@ def coarse_mapping(
         sinkhorn,
     )
     matched = [p.point_ids[ix.cpu().numpy()] for p, ix in zip(patches, idx)]
-    weights = [p.point_weights[np.searchsorted(p.point_ids, m)] for p, m in zip(patches, matched)]
 
-    # Training pairs per local mesh: (input on R1's local mesh, id of its target point, fusion
-    # weight, loss weight); the loss weights of each local mesh sum to 1.
+    # Training pairs per local mesh: (input on R1's local mesh, id of its target point, loss
+    # weight); the loss weights of each local mesh sum to 1.
     share = config.closest_point_share
     src = [p.samples for p in patches]
     loss_share = [np.full(len(p.samples), 1.0 / len(p.samples)) for p in patches]
@@ -240,7 +239,6 @@ def coarse_mapping(
         src = [np.concatenate([x, p.frame.to_local(feet[p.point_ids])])
                for x, p in zip(src, patches)]
         matched = [np.concatenate([m, p.point_ids]) for p, m in zip(patches, matched)]
-        weights = [np.concatenate([w, p.point_weights]) for p, w in zip(patches, weights)]
         loss_share = [np.concatenate([(1 - share) * w, np.full(len(p.point_ids),
                                                                share / len(p.point_ids))])
                       for w, p in zip(loss_share, patches)]
@@ -263,10 +261,12 @@ def coarse_mapping(
     if refine_epochs > 0:
         # The paper's second pass: targets are the weighted fusion of all MLPs' outputs for
         # each point (see ``CoarseConfig.refine_epochs`` for why it is off by default).
+        # Fusion weight of each pair: that of its target point's vertex (point_ids is sorted).
         with torch.no_grad():
             out = (model(inputs) + base).double().cpu().numpy()
-        rows = [(m, p.frame.to_global(out[b, : len(m)]), w)
-                for b, (p, m, w) in enumerate(zip(patches, matched, weights))]
+        rows = [(m, p.frame.to_global(out[b, : len(m)]),
+                 p.point_weights[np.searchsorted(p.point_ids, m)])
+                for b, (p, m) in enumerate(zip(patches, matched))]
         fused_points = weighted_fusion(
             points.shape[0],
             np.concatenate([r[0] for r in rows]),
