@@ -3,7 +3,9 @@
     python -m img_core.bench [--experiments 1,2,3,4] [--ref-vertices 2562,36002] [--seeds 5]
         [--first-seed 0] [--json runs.json] [--load earlier.json ...]
         [--shapes rabbit,maxplanck,box] [--quick] [--markdown] [--out docs/benchmark.md]
-        [--data DIR] [--device auto] [--sinkhorn | --all]
+        [--data DIR] [--device auto] [--sinkhorn] [--floors] [--all]
+
+    python -m img_core.bench --experiments none --floors   # the accuracy floors alone, seconds
 
 Progress goes to stderr, tables to stdout. Every number is the PM distance in mm (mean ± std over
 the iMG seeds 0..S-1, one fixed input cloud per case, as in the paper), with the default
@@ -363,6 +365,41 @@ def timing(r: Runner, sizes: Sequence[int], epoch_scale: float) -> bd.Section:
     )
 
 
+HEAD_FLOOR = ("Shape", "truth V", "truth edge", "from the input points", "from all truth vertices",
+              "Loop subdivision of the truth", "cloud's cube")
+NOTES_FLOOR = (
+    "Floors (img_core.bench_floor): the truth's own triangles, split in four twice, moved onto the "
+    "weighted local quadrics that fine mapping's final projection fits to a point set; PM "
+    "distance (mm) to the truth. From the input points: what a mesh that follows the fine "
+    "stage's surface scores with nothing else wrong (no web, fold or hole). From all truth "
+    "vertices: the surface model's own floor.",
+    "Loop subdivision: a smooth surface near all the truth's vertices; on a faceted truth "
+    "(large triangles) it pays for the facets.",
+    "cloud's cube: PM of the cube the authors' box cloud lies on against the cube at the origin, "
+    "the box's floor against that truth.",
+)
+
+
+def floor_section(shapes: Sequence[bd.Shape]) -> bd.Section:
+    """How close a smooth surface made from each shape's input points gets to its truth."""
+    from img_core import bench_floor
+
+    rows = []
+    for s in shapes:
+        log.info("floors: %s", s.name)
+        fl = bench_floor.floors(s.points, s.truth_vertices, s.truth_faces)
+        cube = "—"
+        if s.aligned_truth_vertices is not None:
+            pm = metrics.pm_distance(s.aligned_truth_vertices, s.truth_faces, s.truth_vertices,
+                                     s.truth_faces)
+            cube = f"{pm.value:.3f}"
+        rows.append((bd.LABELS[s.name], f"{fl.truth_vertices:,}", f"{fl.truth_edge:.2f}",
+                     f"{fl.from_points.value:.3f}", f"{fl.from_truth.value:.3f}",
+                     f"{fl.loop:.3f}", cube))
+    return bd.Section("Accuracy floors: what a smooth surface of the input points scores",
+                      HEAD_FLOOR, tuple(rows), NOTES_FLOOR)
+
+
 def sinkhorn_section() -> bd.Section:
     title = "Sinkhorn matching: speed and quality"
     try:
@@ -384,7 +421,8 @@ def _precision_info(precision: str, device: str) -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m img_core.bench", description=__doc__.split("\n")[0])
-    p.add_argument("--experiments", default="1,2,3,4", help="comma list of 1,2,3,4")
+    p.add_argument("--experiments", default="1,2,3,4",
+                   help="comma list of 1,2,3,4, or none (e.g. with --floors)")
     p.add_argument("--ref-vertices", default="2562,36002", help="reference sizes (10 n^2 + 2)")
     p.add_argument("--seeds", type=int, default=5, help="iMG runs per case (seeds 0..S-1)")
     p.add_argument(
@@ -423,7 +461,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--epoch-scale", type=float, default=None, help="multiply every stage's epochs")
     p.add_argument("--no-self-intersections", action="store_true", help="skip that count")
     p.add_argument("--sinkhorn", action="store_true", help="add the Sinkhorn timing table")
-    p.add_argument("--all", action="store_true", help="experiments 1-4 and the Sinkhorn table")
+    p.add_argument("--floors", action="store_true",
+                   help="add the accuracy floors table (img_core.bench_floor; no iMG runs)")
+    p.add_argument("--all", action="store_true",
+                   help="experiments 1-4, the Sinkhorn and the floors tables")
     p.add_argument("--markdown", action="store_true", help="GitHub tables on stdout")
     p.add_argument("--out", type=Path, default=None, help="also write the markdown report here")
     p.add_argument("--json", type=Path, default=None, help="write every run's metrics here")
@@ -448,7 +489,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _main(args: argparse.Namespace) -> int:
-    exps = {1, 2, 3, 4} if args.all else set(_ints(args.experiments))
+    exps = ({1, 2, 3, 4} if args.all else
+            set() if args.experiments.strip() in ("", "none") else set(_ints(args.experiments)))
     sizes = [2562] if args.quick else _ints(args.ref_vertices)
     seeds = 1 if args.quick else args.seeds
     if seeds < 1 or args.first_seed < 0:
@@ -493,6 +535,8 @@ def _main(args: argparse.Namespace) -> int:
         sections.append(timing(runner, sizes, scale))
     if args.sinkhorn or args.all:
         sections.append(sinkhorn_section())
+    if args.floors or args.all:
+        sections.append(floor_section(shapes))
 
     info = bd.machine_info(device)
     info.update(

@@ -12,7 +12,6 @@ import os
 import platform
 import time
 from collections.abc import Callable
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -21,7 +20,8 @@ from scipy.spatial.distance import cdist
 
 from img_core.sinkhorn import SinkhornConfig, match, match_batched, plan_cost
 
-BUNNY = Path("/work/shared/benchmarks/meshes/bunny.off")
+BUNNY = "meshes/bunny.off"
+"""The Stanford bunny, under the benchmark data folder (``bench_data.default_data_dir``)."""
 
 
 def _exact(x: torch.Tensor, y: torch.Tensor) -> float:
@@ -53,11 +53,14 @@ def _unit(points: torch.Tensor) -> torch.Tensor:
 
 
 def _bunny(n: int, gen: torch.Generator) -> torch.Tensor | None:
-    if not BUNNY.exists():
+    from img_core.bench_data import default_data_dir
+
+    path = default_data_dir() / BUNNY
+    if not path.is_file():
         return None
     import trimesh
 
-    vertices = torch.tensor(np.asarray(trimesh.load(BUNNY, process=False).vertices),
+    vertices = torch.tensor(np.asarray(trimesh.load(path, process=False).vertices),
                             dtype=torch.float32)
     pick = torch.randperm(len(vertices), generator=gen)[:n]
     return _unit(vertices[pick])
