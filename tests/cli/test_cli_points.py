@@ -106,9 +106,12 @@ def test_a_turntable_hole_is_spanned_flat_unless_disabled(tmp_path: Path, holed_
     moved = np.linalg.norm(meshes[False] - meshes[True], axis=1) > 1e-9
     assert moved.sum() == filled[False]
     # They lie over the hole (|x|, |y| < 42 mm) or next to it, on the bottom's side of the cube,
-    # and the bottom face is closer to the filled mesh.
+    # around its centre, and the bottom face is closer to the filled mesh. How many sit on the
+    # rim rather than inside depends on R1, which differs between CPUs (float32 or bfloat16
+    # training steps): 5 of 12 inside on a 2-core AMD EPYC, all within a point spacing (5 mm).
     over = meshes[True][moved]
     assert np.abs(over[:, :2]).max() < 52.0 and over[:, 2].max() < -40.0, over[:, 2].max()
-    assert (np.abs(over[:, :2]).max(axis=1) < 42.0).mean() > 0.5
+    assert (np.abs(over[:, :2]).max(axis=1) < 47.0).mean() > 0.5
+    assert np.abs(over[:, :2].mean(axis=0)).max() < 21.0
     sag = {k: point_to_mesh(bottom, v, f).mean() for k, v in meshes.items()}
     assert sag[False] < sag[True]
