@@ -106,19 +106,6 @@ def run_points(args: argparse.Namespace) -> int:
     return 0
 
 
-class _Counted:
-    """Wrap a frame iterator to drive the "read" progress bar."""
-
-    def __init__(self, frames, total: int, progress: Bars) -> None:
-        self.frames, self.total, self.progress, self.count = frames, total, progress, 0
-
-    def __iter__(self):
-        for frame in self.frames:
-            self.count += 1
-            self.progress("read frames", self.count, self.total)
-            yield frame
-
-
 def fuse_recording(location: str, args: argparse.Namespace, bars: Bars, frames=None):
     """Read (or take) frames and fuse them; returns (FusedCloud, source description, truth)."""
     from capture.fusion import FusionConfig, fuse
@@ -132,8 +119,7 @@ def fuse_recording(location: str, args: argparse.Namespace, bars: Bars, frames=N
         return fuse(frames, config, bars, None), {"source": "live"}, None
     options = SourceOptions(depth_topic=args.depth_topic, max_frames=args.max_frames)
     with open_source(location, options) as source:
-        counted = _Counted(iter(source), len(source), bars)
-        cloud = fuse(counted, config, bars, true_poses)
+        cloud = fuse(source, config, bars, true_poses)  # sized: fusion's bar has a total
         described = source.describe()
     return cloud, described, truth
 

@@ -118,7 +118,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--record", metavar="PATH", help="also save the captured frames (.bag or .db3)"
     )
 
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    p.add_argument("-q", "--quiet", action="store_true",
+                   help="no progress (bars on a terminal, a line per quarter of each step "
+                   "otherwise)")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return p
 

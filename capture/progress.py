@@ -1,34 +1,64 @@
-"""Progress callbacks ``(task, done, total)`` rendered as terminal bars for the CLI."""
+"""Progress callbacks ``(task, done, total)`` rendered for the CLI: bars on a terminal, a few
+plain lines otherwise (a log file or a pipe, where a redrawn bar would write a line per step)."""
 
 from __future__ import annotations
 
 import sys
-from typing import Any
+import time
+from typing import Any, TextIO
 
 
 class Bars:
-    """One tqdm bar per task name; a new task closes the previous bar. Silent when disabled."""
+    """One tqdm bar per task name on a terminal; a new task closes the previous bar.
 
-    def __init__(self, enabled: bool = True) -> None:
-        self.enabled = enabled and sys.stderr is not None
+    When the stream is not a terminal, each task prints a line when it starts and each time it
+    passes another ``every`` share of its total (and when it ends), with the seconds since it
+    started. Silent when disabled.
+    """
+
+    def __init__(self, enabled: bool = True, stream: TextIO | None = None,
+                 every: float = 0.25) -> None:
+        self.stream = stream if stream is not None else sys.stderr
+        self.enabled = enabled and self.stream is not None
+        self.every = every
         self._bar: Any = None
         self._task: str | None = None
+        self._started = 0.0
+        self._shown = -1  # plain mode: the last share step printed
+
+    def _terminal(self) -> bool:
+        isatty = getattr(self.stream, "isatty", None)
+        return bool(isatty and isatty())
 
     def __call__(self, task: str, done: int, total: int) -> None:
         if not self.enabled:
             return
-        from tqdm import tqdm
-
         if task != self._task:
             self.close()
             self._task = task
-            self._bar = tqdm(total=total or None, desc=task, unit="step", leave=True,
-                             dynamic_ncols=True, file=sys.stderr)
+            self._started = time.perf_counter()
+            self._shown = -1
+            if self._terminal():
+                from tqdm import tqdm
+
+                self._bar = tqdm(total=total or None, desc=task, unit="step", leave=True,
+                                 dynamic_ncols=True, file=self.stream)
         if self._bar is not None:
             if total and self._bar.total != total:
                 self._bar.total = total
             self._bar.n = done
             self._bar.refresh()
+            return
+        self._plain(task, done, total)
+
+    def _plain(self, task: str, done: int, total: int) -> None:
+        step = int(done / total / self.every) if total > 0 else 0
+        if step <= self._shown:
+            return
+        self._shown = step
+        count = f"{done}/{total}" if total > 0 else f"{done}"
+        seconds = time.perf_counter() - self._started
+        print(f"{task}: {count} ({seconds:.1f} s)", file=self.stream, flush=True)
 
     def close(self) -> None:
         if self._bar is not None:
