@@ -30,8 +30,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="replay a recording (.bag, .db3, .mcap, .r3d, Stray Scanner folder) and mesh it",
     )
     mode.add_argument(
-        "--points", metavar="CLOUD", help="mesh a point cloud file (.ply, .pcd, .xyz, .obj)"
-    )
+        "--points", metavar="CLOUD",
+        help="mesh a point cloud file (.ply, .pcd, .xyz, .xyzn, .pts; .obj, .off, .stl: their "
+        "vertices)")
     mode.add_argument(
         "--live", action="store_true", help="scan live with an OAK camera on a turntable rig"
     )
