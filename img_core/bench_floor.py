@@ -24,7 +24,8 @@ import numpy as np
 
 from img_core import metrics
 from img_core.fine.config import FineConfig
-from img_core.fine.surface import project_to_local_quadrics
+from img_core.fine.stage import quadric_targets
+from img_core.reference import mesh_edges
 
 
 @dataclass(frozen=True)
@@ -55,22 +56,14 @@ def subdivide(vertices: np.ndarray, faces: np.ndarray, times: int,
     return np.asarray(mesh.vertices, np.float64), np.asarray(mesh.triangles, np.int64)
 
 
-def quadric_surface(points: np.ndarray, queries: np.ndarray, cfg: FineConfig) -> np.ndarray:
-    """``queries`` moved onto the weighted local quadrics of ``points``, as fine mapping's final
-    projection makes them (``surface_k``, ``final_robust``, ``final_tukey`` and the bandwidth)."""
-    h = cfg.surface_bandwidth
-    return project_to_local_quadrics(
-        points, queries, cfg.surface_k, robust=cfg.final_robust,
-        bandwidth=None if h is None else h * cfg.final_bandwidth_scale, tukey=cfg.final_tukey)
-
-
 def surface_floor(points: np.ndarray, truth_vertices: np.ndarray, truth_faces: np.ndarray,
                   cfg: FineConfig | None = None, subdivisions: int = 2) -> metrics.PMDistance:
     """PM distance to the truth of its ``subdivisions``-times split mesh moved onto the quadric
     surface of ``points`` (N, 3)."""
     cfg = cfg or FineConfig()
     v, f = subdivide(truth_vertices, truth_faces, subdivisions)
-    return metrics.pm_distance(quadric_surface(points, v, cfg), f, truth_vertices, truth_faces)
+    on = quadric_targets(points, v, cfg, final=True)  # as fine mapping's final projection
+    return metrics.pm_distance(on, f, truth_vertices, truth_faces)
 
 
 def floors(points: np.ndarray, truth_vertices: np.ndarray, truth_faces: np.ndarray,
@@ -78,7 +71,7 @@ def floors(points: np.ndarray, truth_vertices: np.ndarray, truth_faces: np.ndarr
     """Every floor of one shape (input ``points`` (N, 3) and its ground truth)."""
     tv = np.asarray(truth_vertices, np.float64)
     tf = np.asarray(truth_faces, np.int64)
-    edges = np.linalg.norm(tv[tf] - tv[np.roll(tf, 1, axis=1)], axis=2)
+    edges = np.linalg.norm(np.diff(tv[mesh_edges(tf)], axis=1)[:, 0], axis=1)
     lv, lf = subdivide(tv, tf, subdivisions, loop=True)
     return Floor(
         truth_vertices=len(tv),

@@ -139,7 +139,7 @@ def _prepare(points: np.ndarray, lm: LocalMeshes, r2: np.ndarray, faces: np.ndar
     frames, samples, clouds, verts, train, surfs = [], [], [], [], [], []
     local_targets = None
     if cfg.surface_targets == "local":
-        local_targets = _quadrics(points, r2, cfg)
+        local_targets = quadric_targets(points, r2, cfg)
     for j in range(lm.count):
         p = points[lm.points(j)]
         v = r2[lm.vertices(j)]
@@ -179,8 +179,8 @@ def _prepare(points: np.ndarray, lm: LocalMeshes, r2: np.ndarray, faces: np.ndar
     return out
 
 
-def _quadrics(points: np.ndarray, queries: np.ndarray, cfg: FineConfig, residuals: bool = False,
-              final: bool = False):
+def quadric_targets(points: np.ndarray, queries: np.ndarray, cfg: FineConfig,
+                    residuals: bool = False, final: bool = False):
     """``queries`` projected onto their weighted local quadrics with ``cfg``'s settings: the
     vertex targets use ``surface_robust`` and ``surface_tukey``; the final projection
     (``final``) uses ``final_robust``, ``final_tukey`` and the bandwidth scaled by
@@ -372,7 +372,7 @@ def fine_mapping(
     if (cfg.final_projection and cfg.surface_targets == "local"
             and noise <= cfg.final_max_noise):
         r3 = limit_strain(r2, r3, reference.faces, cfg.max_strain)
-        onto, resid = _quadrics(p, r3, cfg, residuals=True, final=True)
+        onto, resid = quadric_targets(p, r3, cfg, residuals=True, final=True)
         share = np.clip(1.0 - resid / max(cfg.final_crease * spacing, 1e-300), 0.0, 1.0)
         r3 = r3 + share[:, None] * (onto - r3)
     r3 = limit_strain(r2, r3, reference.faces, cfg.max_strain)
