@@ -33,8 +33,8 @@ class GlobalConfig:
     800 (the authors' demo uses 600), affordable since the bfloat16 training steps: R1's PM
     distance at 36,002 vertices, seeds 0 and 1, 400 -> 600 -> 800 steps: box 0.35 / 0.47 ->
     0.32 / 0.35 -> 0.24 / 0.27 mm, Max Planck 0.45 / 0.37 -> 0.25 / 0.32 -> 0.22 / 0.21, rabbit
-    0.48 / 0.52 -> 0.49 / 0.38 -> 0.30 / 0.37 (paper: 0.39 / 0.48 / 0.39); about 45 s on the
-    2-core CPU."""
+    0.48 / 0.52 -> 0.49 / 0.38 -> 0.30 / 0.37 (paper: 0.39 / 0.48 / 0.39), measured with fixed
+    samples. 800 rotated steps take about 74 s on the AMD machine (57 s fixed)."""
     lr: float = 1e-3
     """Adam learning rate."""
     lr_final: float = 1e-4
@@ -52,6 +52,22 @@ class GlobalConfig:
     """Steps of the ellipsoid fit."""
     init_samples: int = 500
     """Sphere samples of the ellipsoid fit."""
+    rotate_samples: bool = True
+    """Turn the |Pi| Fibonacci samples by a fresh uniformly random rotation before every step,
+    and solve each step's matching cold. False: the same samples at every step, as in the
+    paper, with warm-started matchings.
+
+    With fixed samples f1 is fitted at 2,500 points of the sphere only, and a 36,002-vertex R1
+    has 14 vertices per sample: between two samples matched to different ears nothing holds f1
+    on the surface, and R1 spans the gap. Bunny, seed 0, R1 at 36,002 vertices (AMD machine):
+    fixed 0.341 mm, 1,120 vertices more than 1 mm from the truth (70 of the 2,500 samples) and
+    186 more than 3 mm; 1,600 fixed steps instead of 800: 0.235, 441 and 174, the webs stay;
+    rotated: 0.266, 369 and 85. The potentials of a warm start belong to the previous step's
+    samples, another set once rotated: reusing the target potential (support rebuilt) gave
+    0.428 mm, rotations of at most 0.07 rad with the usual warm start 0.440. Cold matchings
+    alone, fixed samples: 0.287, with 185 vertices more than 3 mm off. They cost about 20 ms
+    a step (global mapping 57 -> 74 s on the AMD machine). See docs/benchmark.md for the
+    whole pipeline."""
 
 
 @dataclass(frozen=True)
@@ -80,6 +96,17 @@ def principal_ellipsoid(points: np.ndarray, directions: np.ndarray) -> np.ndarra
     evals, evecs = np.linalg.eigh(np.cov((points - centre).T))
     axes = np.sqrt(3.0 * np.clip(evals, 1e-12, None))
     return centre + ((directions @ evecs) * axes) @ evecs.T
+
+
+def random_rotation(generator: torch.Generator | None) -> torch.Tensor:
+    """(3, 3) float32 rotation drawn uniformly (from a normalised Gaussian quaternion)."""
+    q = torch.randn(4, generator=generator, dtype=torch.float64)
+    w, v = q[0], q[1:]
+    cross = torch.zeros(3, 3, dtype=torch.float64)  # cross @ x = v x x
+    cross[0, 1], cross[0, 2], cross[1, 2] = -v[2], v[1], -v[0]
+    cross = cross - cross.T
+    rot = torch.eye(3, dtype=torch.float64) + 2 * (w * cross + cross @ cross) / (q @ q)
+    return rot.float()
 
 
 def _fit_ellipsoid(
@@ -133,7 +160,8 @@ def global_mapping(
         if config.init == "ellipsoid":
             _fit_ellipsoid(model, points, config, device)
         ok, loss, losses, agreement = _train(
-            model, samples, target, reference, ref_inputs, config, sinkhorn, device, progress
+            model, samples, target, reference, ref_inputs, config, sinkhorn, device, progress,
+            generator,
         )
         if ok or restarts >= config.max_restarts:
             if not ok:
@@ -161,6 +189,7 @@ def _train(
     sinkhorn: SinkhornConfig,
     device: torch.device,
     progress: Progress | None,
+    generator: torch.Generator | None = None,
 ) -> tuple[bool, float, list[float], float]:
     opt = adam(model.parameters(), config.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(
@@ -172,8 +201,11 @@ def _train(
     agreement = 1.0
     for epoch in range(config.epochs):
         opt.zero_grad(set_to_none=True)
-        out = model(samples)[0]
-        m = match(out.detach(), target, sinkhorn, warm)
+        if config.rotate_samples:
+            out = model(samples @ random_rotation(generator).to(device))[0]
+        else:
+            out = model(samples)[0]
+        m = match(out.detach(), target, sinkhorn, None if config.rotate_samples else warm)
         warm = m.state
         loss = torch.linalg.vector_norm(out - target[m.index], dim=1).mean()
         loss.backward()

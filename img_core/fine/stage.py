@@ -378,11 +378,12 @@ def fine_mapping(
     r3 = limit_strain(r2, r3, reference.faces, cfg.max_strain)
     reverted = 0
     # keep_better is checked before untangling too: when R3 is no better, skip that work.
-    r2_distance = pm_distance_to_points(r2, reference.faces, p) if cfg.keep_better else 0.0
-    kept_r2 = cfg.keep_better and not _closer(p, r3, reference.faces, r2_distance)
+    fit = CloudFit(p, cfg) if cfg.keep_better else None
+    r2_distance = fit.distance(r2, reference.faces) if fit is not None else 0.0
+    kept_r2 = fit is not None and not _closer(fit, r3, reference.faces, r2_distance)
     if cfg.untangle and not kept_r2:
         r3, reverted = untangle(r2, r3, reference.faces)
-        kept_r2 = cfg.keep_better and not _closer(p, r3, reference.faces, r2_distance)
+        kept_r2 = fit is not None and not _closer(fit, r3, reference.faces, r2_distance)
     if kept_r2:
         r3 = r2.copy()
     t4 = time.perf_counter()
@@ -428,9 +429,34 @@ def drop_outliers(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
     return points[_within(point_to_mesh(points, vertices, faces), factor)]
 
 
-def _closer(points: np.ndarray, r3: np.ndarray, faces: np.ndarray, r2_distance: float) -> bool:
-    """Whether the cloud's mean distance to R3 is below ``r2_distance`` (its distance to R2)."""
-    distance = pm_distance_to_points(r3, faces, points)
+class CloudFit:
+    """A mesh's two-sided distance to a cloud, the cloud's analogue of the PM distance: the mean
+    of the points' distance to the mesh's triangles and the vertices' distance to the cloud's
+    surface (their projection onto its local quadrics, ``quadric_targets``). No ground truth is
+    involved.
+
+    The points' side alone favours a coarse mesh whose vertices stand off the surface: its
+    chords then pass closer to the points between them. Max Planck at 2,562 vertices (seed 0,
+    the sphere samples rotated): R2 0.1175 mm from the truth, R3 0.0981, but the points were
+    0.0893 (normalised) from both, so R3 was thrown away; the rabbit with noise 20 % / 5 mm:
+    R2 0.271, R3 0.238, thrown away too. Two-sided, both keep R3. The vertices' side uses
+    quadrics, not the points' tangent planes: the surface curves away from a tangent plane, and
+    the planes' side rewards vertices outside a sphere by about a tenth of the chords' sag.
+    """
+
+    def __init__(self, points: np.ndarray, cfg: FineConfig) -> None:
+        self.points = points
+        self.cfg = cfg
+
+    def distance(self, vertices: np.ndarray, faces: np.ndarray) -> float:
+        onto = quadric_targets(self.points, vertices, self.cfg)
+        off = float(np.linalg.norm(onto - vertices, axis=1).mean())
+        return 0.5 * (pm_distance_to_points(vertices, faces, self.points) + off)
+
+
+def _closer(fit: CloudFit, r3: np.ndarray, faces: np.ndarray, r2_distance: float) -> bool:
+    """Whether R3's two-sided distance to the cloud is below ``r2_distance`` (R2's)."""
+    distance = fit.distance(r3, faces)
     if not distance < r2_distance:
         log.info("fine: R3 is no closer to the cloud than R2 (%.4g vs %.4g); keeping R2",
                  distance, r2_distance)

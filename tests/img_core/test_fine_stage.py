@@ -11,9 +11,17 @@ import torch
 
 from img_core.errors import InputError
 from img_core.fine.config import FineConfig
-from img_core.fine.stage import _chunks, _improves, _Local, drop_outliers, fine_mapping
-from img_core.metrics import pm_distance, self_intersections
+from img_core.fine.stage import (
+    CloudFit,
+    _chunks,
+    _improves,
+    _Local,
+    drop_outliers,
+    fine_mapping,
+)
+from img_core.metrics import pm_distance, pm_distance_to_points, self_intersections
 from img_core.reference import geodesic_icosphere, icosphere_reference
+from img_core.sampling import fibonacci_sphere
 
 AXES = np.array([0.9, 0.6, 0.45])
 
@@ -159,6 +167,21 @@ def test_a_noisy_cloud_is_refined_from_its_inliers(case):
     assert 0.5 * moved.sum() < res.outliers < moved.sum() + 0.05 * len(points)
     assert pm_distance(res.vertices, ref.faces, tv, tf).value < pm_distance(
         r2, ref.faces, tv, tf).value
+
+
+def test_the_two_sided_cloud_distance_does_not_reward_vertices_off_the_surface():
+    """A coarse sphere whose vertices stand 0.1 % or 0.3 % outside the sampled sphere has its
+    chords closer to the points than the interpolating one: the points' side alone prefers it.
+    Against the sphere itself it is worse, and so it is by ``CloudFit``."""
+    ref, points = icosphere_reference(642), fibonacci_sphere(2500)
+    tv, tf = geodesic_icosphere(40)
+    fit = CloudFit(points, FineConfig())
+    on = ref.vertices
+    for off in (1.001 * on, 1.003 * on):
+        assert pm_distance(on, ref.faces, tv, tf).value < pm_distance(off, ref.faces, tv, tf).value
+        assert pm_distance_to_points(off, ref.faces, points) < pm_distance_to_points(
+            on, ref.faces, points)
+        assert fit.distance(on, ref.faces) < fit.distance(off, ref.faces)
 
 
 def test_final_projection_moves_untrained_r3_onto_the_cloud(case):

@@ -17,6 +17,7 @@ from img_core.global_map import (
     global_mapping,
     normal_agreement,
     principal_ellipsoid,
+    random_rotation,
 )
 from img_core.mesh_ops import vertex_normals
 from img_core.metrics import point_to_mesh
@@ -94,6 +95,29 @@ def test_global_mapping_fits_the_cloud_and_repeats_with_the_seed(small):
     start = point_to_mesh(points, principal_ellipsoid(points, ref.vertices), ref.faces).mean()
     fitted = point_to_mesh(points, a.vertices, ref.faces).mean()
     assert fitted < 0.5 * start and fitted < 0.015
+
+
+def test_random_rotations_are_proper_uniform_and_repeat_with_the_generator():
+    draws = [random_rotation(torch.Generator().manual_seed(5)) for _ in range(2)]
+    torch.testing.assert_close(draws[0], draws[1], rtol=0, atol=0)
+    gen = torch.Generator().manual_seed(0)
+    rots = torch.stack([random_rotation(gen) for _ in range(3000)]).double()
+    eye = torch.eye(3, dtype=torch.float64).expand(3000, 3, 3)
+    assert torch.allclose(rots @ rots.transpose(1, 2), eye, atol=1e-5)
+    assert torch.allclose(torch.linalg.det(rots), torch.ones(3000, dtype=torch.float64), atol=1e-5)
+    # uniform: the image of a fixed axis is spread evenly over the sphere
+    z = rots[:, :, 2]
+    assert z.mean(0).abs().max() < 0.05
+    assert (z.pow(2).mean(0) - 1 / 3).abs().max() < 0.03
+
+
+def test_fixed_samples_are_still_available(small):
+    ref, points, _ = small
+    cfg = GlobalConfig(epochs=20, check_epochs=20, rotate_samples=False)
+    runs = [global_mapping(points, ref, cfg, SinkhornConfig(), torch.Generator().manual_seed(1),
+                           CPU) for _ in range(2)]
+    np.testing.assert_array_equal(runs[0].vertices, runs[1].vertices)
+    assert runs[0].loss < runs[0].losses[0]
 
 
 def test_random_start_is_still_available_and_bad_init_is_refused(small):
