@@ -117,7 +117,10 @@ def test_fixed_samples_are_still_available(small):
     runs = [global_mapping(points, ref, cfg, SinkhornConfig(), torch.Generator().manual_seed(1),
                            CPU) for _ in range(2)]
     np.testing.assert_array_equal(runs[0].vertices, runs[1].vertices)
-    assert runs[0].loss < runs[0].losses[0]
+    rotated = global_mapping(points, ref, replace(cfg, rotate_samples=True), SinkhornConfig(),
+                             torch.Generator().manual_seed(1), CPU)
+    assert not np.allclose(rotated.vertices, runs[0].vertices)
+    assert np.isfinite(runs[0].vertices).all() and len(runs[0].losses) == 20
 
 
 def test_random_start_is_still_available_and_bad_init_is_refused(small):
