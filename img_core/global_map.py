@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from scipy.spatial.transform import Rotation
 
 from img_core.errors import InputError
 from img_core.mesh_ops import vertex_normals
@@ -98,15 +99,10 @@ def principal_ellipsoid(points: np.ndarray, directions: np.ndarray) -> np.ndarra
     return centre + ((directions @ evecs) * axes) @ evecs.T
 
 
-def random_rotation(generator: torch.Generator | None) -> torch.Tensor:
+def random_rotation(generator: torch.Generator) -> torch.Tensor:
     """(3, 3) float32 rotation drawn uniformly (from a normalised Gaussian quaternion)."""
-    q = torch.randn(4, generator=generator, dtype=torch.float64)
-    w, v = q[0], q[1:]
-    cross = torch.zeros(3, 3, dtype=torch.float64)  # cross @ x = v x x
-    cross[0, 1], cross[0, 2], cross[1, 2] = -v[2], v[1], -v[0]
-    cross = cross - cross.T
-    rot = torch.eye(3, dtype=torch.float64) + 2 * (w * cross + cross @ cross) / (q @ q)
-    return rot.float()
+    w, x, y, z = torch.randn(4, generator=generator, dtype=torch.float64).tolist()
+    return torch.from_numpy(Rotation.from_quat([x, y, z, w]).as_matrix()).float()
 
 
 def _fit_ellipsoid(
@@ -189,7 +185,7 @@ def _train(
     sinkhorn: SinkhornConfig,
     device: torch.device,
     progress: Progress | None,
-    generator: torch.Generator | None = None,
+    generator: torch.Generator,
 ) -> tuple[bool, float, list[float], float]:
     opt = adam(model.parameters(), config.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(

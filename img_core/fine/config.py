@@ -155,7 +155,7 @@ class FineConfig:
     """Halve the displacement around every self-intersection R2 lacks, until none is left."""
     keep_better: bool = True
     """Return R2 unchanged when R3 is not closer to the cloud than R2, by the two-sided distance
-    of ``stage.CloudFit`` (no ground truth involved)."""
+    of ``stage.cloud_distance`` (no ground truth involved)."""
     residual_gain: float = 1.0
     """Residual mode: the displacement is this times the network output (smaller: gentler
     first Adam steps, which otherwise throw every vertex about by a sizeable fraction of its

@@ -378,12 +378,11 @@ def fine_mapping(
     r3 = limit_strain(r2, r3, reference.faces, cfg.max_strain)
     reverted = 0
     # keep_better is checked before untangling too: when R3 is no better, skip that work.
-    fit = CloudFit(p, cfg) if cfg.keep_better else None
-    r2_distance = fit.distance(r2, reference.faces) if fit is not None else 0.0
-    kept_r2 = fit is not None and not _closer(fit, r3, reference.faces, r2_distance)
+    r2_distance = cloud_distance(p, r2, reference.faces, cfg) if cfg.keep_better else 0.0
+    kept_r2 = cfg.keep_better and not _closer(p, r3, reference.faces, cfg, r2_distance)
     if cfg.untangle and not kept_r2:
         r3, reverted = untangle(r2, r3, reference.faces)
-        kept_r2 = fit is not None and not _closer(fit, r3, reference.faces, r2_distance)
+        kept_r2 = cfg.keep_better and not _closer(p, r3, reference.faces, cfg, r2_distance)
     if kept_r2:
         r3 = r2.copy()
     t4 = time.perf_counter()
@@ -429,11 +428,12 @@ def drop_outliers(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
     return points[_within(point_to_mesh(points, vertices, faces), factor)]
 
 
-class CloudFit:
-    """A mesh's two-sided distance to a cloud, the cloud's analogue of the PM distance: the mean
-    of the points' distance to the mesh's triangles and the vertices' distance to the cloud's
-    surface (their projection onto its local quadrics, ``quadric_targets``). No ground truth is
-    involved.
+def cloud_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
+                   cfg: FineConfig) -> float:
+    """The two-sided distance of a mesh ``(vertices, faces)`` to a cloud ``points``, the
+    cloud's analogue of the PM distance: the mean of the points' distance to the mesh's
+    triangles and the vertices' distance to the cloud's surface (their projection onto its local
+    quadrics, ``quadric_targets``). No ground truth is involved.
 
     The points' side alone favours a coarse mesh whose vertices stand off the surface: its
     chords then pass closer to the points between them. Max Planck at 2,562 vertices (seed 0,
@@ -443,20 +443,15 @@ class CloudFit:
     quadrics, not the points' tangent planes: the surface curves away from a tangent plane, and
     the planes' side rewards vertices outside a sphere by about a tenth of the chords' sag.
     """
-
-    def __init__(self, points: np.ndarray, cfg: FineConfig) -> None:
-        self.points = points
-        self.cfg = cfg
-
-    def distance(self, vertices: np.ndarray, faces: np.ndarray) -> float:
-        onto = quadric_targets(self.points, vertices, self.cfg)
-        off = float(np.linalg.norm(onto - vertices, axis=1).mean())
-        return 0.5 * (pm_distance_to_points(vertices, faces, self.points) + off)
+    onto = quadric_targets(points, vertices, cfg)
+    off = float(np.linalg.norm(onto - vertices, axis=1).mean())
+    return 0.5 * (pm_distance_to_points(vertices, faces, points) + off)
 
 
-def _closer(fit: CloudFit, r3: np.ndarray, faces: np.ndarray, r2_distance: float) -> bool:
-    """Whether R3's two-sided distance to the cloud is below ``r2_distance`` (R2's)."""
-    distance = fit.distance(r3, faces)
+def _closer(points: np.ndarray, r3: np.ndarray, faces: np.ndarray, cfg: FineConfig,
+            r2_distance: float) -> bool:
+    """Whether R3's ``cloud_distance`` is below ``r2_distance`` (R2's)."""
+    distance = cloud_distance(points, r3, faces, cfg)
     if not distance < r2_distance:
         log.info("fine: R3 is no closer to the cloud than R2 (%.4g vs %.4g); keeping R2",
                  distance, r2_distance)

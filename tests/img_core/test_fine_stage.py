@@ -12,10 +12,10 @@ import torch
 from img_core.errors import InputError
 from img_core.fine.config import FineConfig
 from img_core.fine.stage import (
-    CloudFit,
     _chunks,
     _improves,
     _Local,
+    cloud_distance,
     drop_outliers,
     fine_mapping,
 )
@@ -172,16 +172,16 @@ def test_a_noisy_cloud_is_refined_from_its_inliers(case):
 def test_the_two_sided_cloud_distance_does_not_reward_vertices_off_the_surface():
     """A coarse sphere whose vertices stand 0.1 % or 0.3 % outside the sampled sphere has its
     chords closer to the points than the interpolating one: the points' side alone prefers it.
-    Against the sphere itself it is worse, and so it is by ``CloudFit``."""
+    Against the sphere itself it is worse, and so it is by ``cloud_distance``."""
     ref, points = icosphere_reference(642), fibonacci_sphere(2500)
     tv, tf = geodesic_icosphere(40)
-    fit = CloudFit(points, FineConfig())
     on = ref.vertices
     for off in (1.001 * on, 1.003 * on):
         assert pm_distance(on, ref.faces, tv, tf).value < pm_distance(off, ref.faces, tv, tf).value
         assert pm_distance_to_points(off, ref.faces, points) < pm_distance_to_points(
             on, ref.faces, points)
-        assert fit.distance(on, ref.faces) < fit.distance(off, ref.faces)
+        assert cloud_distance(points, on, ref.faces, FineConfig()) < cloud_distance(
+            points, off, ref.faces, FineConfig())
 
 
 def test_final_projection_moves_untrained_r3_onto_the_cloud(case):
