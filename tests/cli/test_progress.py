@@ -5,6 +5,7 @@ from __future__ import annotations
 import fcntl
 import io
 import os
+import select
 import struct
 import termios
 
@@ -36,6 +37,17 @@ def test_disabled_bars_print_nothing():
     assert out.getvalue() == ""
 
 
+def _drain(fd: int, quiet_s: float = 0.5) -> bytes:
+    """Everything written to a pseudo-terminal so far: one read can return only part of it."""
+    chunks = []
+    while select.select([fd], [], [], quiet_s)[0]:
+        chunk = os.read(fd, 65536)
+        if not chunk:
+            break
+        chunks.append(chunk)
+    return b"".join(chunks)
+
+
 def test_a_terminal_gets_a_redrawn_bar():
     master, slave = os.openpty()
     fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 100, 0, 0))  # 100 columns
@@ -46,7 +58,7 @@ def test_a_terminal_gets_a_redrawn_bar():
             bars("coarse", step, 10)
         bars.close()
         tty.flush()
-        text = os.read(master, 65536).decode(errors="replace")
+        text = _drain(master).decode(errors="replace")
     os.close(master)
     assert "coarse" in text and "10/10" in text
     assert "\r" in text  # redrawn in place, not one line per step
