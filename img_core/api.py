@@ -209,7 +209,7 @@ def generate(
                 "coarse", norm.invert(current), time.perf_counter() - t0, c.loss,
                 {"local_meshes_trained": c.trained, "kept_global": c.kept_r1,
                  "epochs": list(c.epochs), "relax_iterations": c.relax_iterations,
-                 "filled_vertices": n_filled, **counted},
+                 "samples": c.samples, "filled_vertices": n_filled, **counted},
             )
         )
     if "fine" in names:

@@ -97,7 +97,19 @@ class CoarseConfig:
     0.138 / 0.125, 0.137 / 0.124; Max Planck 0.096 / 0.067, 0.078 / 0.064, 0.078 / 0.065. At
     2,562 vertices, share 0.5 with the second pass against 0.7 without: rabbit 0.310 / 0.200 ->
     0.212 / 0.171, box 0.182 / 0.146 -> 0.160 / 0.139, Max Planck 0.176 / 0.106 -> 0.126 /
-    0.104. The pairs double what each step trains on."""
+    0.104. The pairs add one training pair per point to every step (see ``sample_ratio``)."""
+    sample_ratio: float = 1.0
+    """Lloyd samples drawn on each local mesh per point of its local cloud (the paper: 1, as
+    many samples as points), at least ``min_points``. With the closest-point pairs
+    (``closest_point_share``) every point already gives one training pair, so each step trains
+    on (1 + this) pairs per point. 0.5 trains on 3/4 of the rows (the rabbit's coarse stage from
+    one R1, runs alternated on the AMD machine: 39 / 49 s -> 33 / 27 s) and was as close on
+    clean clouds but farther on noisy ones, so the paper's 1 stays. Seed 0, 2,562 vertices, PM
+    in mm, coarse / fine, 1 -> 0.5: rabbit 0.186 / 0.156 -> 0.183 / 0.155, Max Planck 0.117 /
+    0.098 -> 0.117 / 0.098, box 0.152 / 0.135 -> 0.152 / 0.134, iPhone scan 1.221 / 1.243 ->
+    1.207 / 1.200; noise 40 % / 3 mm: rabbit 0.397 / 0.345 -> 0.405 / 0.357, Max Planck 0.304 /
+    0.249 -> 0.309 / 0.257, box 0.326 / 0.365 -> 0.336 / 0.373, the authors' noised box 0.238 /
+    0.291 -> 0.249 / 0.296."""
     residual: bool = True
     """Each MLP learns the displacement of its local mesh from R1 (output added to the unenlarged
     input, last layer zeroed so training starts at R1) instead of its position; it converges in
@@ -107,6 +119,8 @@ class CoarseConfig:
         if self.epochs < 1 or self.refine_epochs < 0:
             raise InputError("coarse epochs must be >= 1 and refine_epochs >= 0, got "
                              f"{self.epochs} and {self.refine_epochs}")
+        if not self.sample_ratio > 0:
+            raise InputError(f"coarse sample_ratio must be > 0, got {self.sample_ratio}")
         if not 0.0 <= self.closest_point_share <= 1.0:
             raise InputError("coarse closest_point_share must be in [0, 1], "
                              f"got {self.closest_point_share}")
@@ -127,6 +141,8 @@ class CoarseResult:
     ``CoarseConfig.dense_vertices`` and ``refine_epochs``)."""
     relax_iterations: int = 0
     """Tangential relaxation iterations applied to R2."""
+    samples: int = 0
+    """Lloyd samples drawn, over all trained local meshes (``CoarseConfig.sample_ratio``)."""
 
 
 def pass_epochs(config: CoarseConfig, n_vertices: int) -> tuple[int, int]:
@@ -134,6 +150,11 @@ def pass_epochs(config: CoarseConfig, n_vertices: int) -> tuple[int, int]:
     factor = config.dense_factor if n_vertices >= config.dense_vertices else 1.0
     refine = max(1, round(config.refine_epochs * factor)) if config.refine_epochs > 0 else 0
     return max(1, round(config.epochs * factor)), refine
+
+
+def sample_count(config: CoarseConfig, n_points: int) -> int:
+    """Lloyd samples of a local mesh whose local cloud has ``n_points`` points."""
+    return max(config.min_points, round(config.sample_ratio * n_points))
 
 
 def relax_iterations(config: CoarseConfig, n_vertices: int) -> int:
@@ -210,7 +231,8 @@ def coarse_mapping(
             keep = ~skip_faces[local.face_ids_of(i, reference.faces)]
             faces = faces[keep] if keep.any() else faces
         samples = lloyd_samples(
-            frame.to_local(r1[members]), faces, ids.shape[0], rng, config.lloyd_iterations
+            frame.to_local(r1[members]), faces, sample_count(config, ids.shape[0]), rng,
+            config.lloyd_iterations
         )
         patches.append(
             _Patch(frame, members, ids, weight_of[i][nearest[ids]], samples)
@@ -291,7 +313,7 @@ def coarse_mapping(
             vertices, kept_r1 = r1.copy(), True
     return CoarseResult(vertices=vertices, loss=float(final.mean()), trained=len(patches),
                         kept_r1=kept_r1, epochs=(epochs, refine_epochs),
-                        relax_iterations=n_relax)
+                        relax_iterations=n_relax, samples=sum(len(p.samples) for p in patches))
 
 
 def _fuse_vertices(model, patches, kept, reference, r1, config, as_t) -> np.ndarray:

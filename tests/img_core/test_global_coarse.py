@@ -198,6 +198,23 @@ def test_fused_second_pass_pulls_r2_off_the_cloud(small):
         CoarseConfig(refine_epochs=-1)
 
 
+def test_sample_ratio_sets_the_lloyd_samples_per_local_cloud_point(small):
+    """Each local mesh draws round(ratio x its local cloud's points) samples, at least
+    min_points; the paper's one per point is ratio 1."""
+    ref, points, (r1, _) = small
+    _, clouds = split_cloud(points, r1.vertices, ref.coarse.members)
+    sizes = np.array([len(c) for c in clouds])
+    sizes = sizes[sizes >= CoarseConfig().min_points]  # smaller local clouds are not trained
+    for ratio, expect in ((1.0, sizes.sum()), (0.5, np.maximum(8, np.round(0.5 * sizes)).sum())):
+        cfg = CoarseConfig(epochs=1, sample_ratio=ratio, min_points=8, keep_better=False)
+        out = coarse_mapping(points, ref, r1.vertices, cfg, SinkhornConfig(),
+                             torch.Generator().manual_seed(0), np.random.default_rng(0), CPU)
+        assert out.trained == len(sizes)
+        assert out.samples == expect
+    with pytest.raises(InputError, match="sample_ratio"):
+        CoarseConfig(sample_ratio=0.0)
+
+
 def test_coarse_mapping_keeps_an_r1_it_cannot_improve():
     """R1 exactly on the sampled ellipsoid: a few high-rate steps only shake it, so R1 comes
     back unchanged; without the check the shaken mesh is returned."""
