@@ -204,9 +204,11 @@ def test_sample_ratio_sets_the_lloyd_samples_per_local_cloud_point(small):
     ref, points, (r1, _) = small
     _, clouds = split_cloud(points, r1.vertices, ref.coarse.members)
     sizes = np.array([len(c) for c in clouds])
-    sizes = sizes[sizes >= CoarseConfig().min_points]  # smaller local clouds are not trained
-    for ratio, expect in ((1.0, sizes.sum()), (0.5, np.maximum(8, np.round(0.5 * sizes)).sum())):
-        cfg = CoarseConfig(epochs=1, sample_ratio=ratio, min_points=8, keep_better=False)
+    least = 8
+    sizes = sizes[sizes >= least]  # smaller local clouds are not trained
+    halved = np.maximum(least, np.round(0.5 * sizes)).sum()
+    for ratio, expect in ((1.0, sizes.sum()), (0.5, halved)):
+        cfg = CoarseConfig(epochs=1, sample_ratio=ratio, min_points=least, keep_better=False)
         out = coarse_mapping(points, ref, r1.vertices, cfg, SinkhornConfig(),
                              torch.Generator().manual_seed(0), np.random.default_rng(0), CPU)
         assert out.trained == len(sizes)
