@@ -209,7 +209,8 @@ def generate(
                 "coarse", norm.invert(current), time.perf_counter() - t0, c.loss,
                 {"local_meshes_trained": c.trained, "kept_global": c.kept_r1,
                  "epochs": list(c.epochs), "relax_iterations": c.relax_iterations,
-                 "samples": c.samples, "filled_vertices": n_filled, **counted},
+                 "samples": c.samples, "noise_spacings": c.noise,
+                 "outliers_left_out": c.outliers, "filled_vertices": n_filled, **counted},
             )
         )
     if "fine" in names:

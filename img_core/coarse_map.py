@@ -10,6 +10,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from img_core.errors import InputError
+from img_core.inliers import MIN_INLIERS, clean_share, noise_spacings
 from img_core.local_frames import LocalFrame, local_frame, weighted_fusion
 from img_core.mesh_ops import Surface
 from img_core.metrics import pm_distance_to_points
@@ -110,6 +111,26 @@ class CoarseConfig:
     1.207 / 1.200; noise 40 % / 3 mm: rabbit 0.397 / 0.345 -> 0.405 / 0.357, Max Planck 0.304 /
     0.249 -> 0.309 / 0.257, box 0.326 / 0.365 -> 0.336 / 0.373, the authors' noised box 0.238 /
     0.291 -> 0.249 / 0.296."""
+    max_noise: float = 0.25
+    """Coarse mapping trains on all points only when the cloud's noise
+    (:func:`img_core.inliers.noise_spacings`) is at most this many point spacings; above it, on
+    the points near R1 (``outlier_factors``), as fine mapping does near R2
+    (``FineConfig.max_noise``). inf: always on all points. The clean benchmark shapes read
+    0.00-0.12, the iPhone box scan 0.05, so they are untouched. On all points the local MLPs
+    followed the moved points of the paper's noisier clouds (R2 farther from the truth than R1
+    in 11 of its 27 noisy cells). The 13 cells that read above 0.25 (seed 0, 2,562 vertices),
+    PM in mm of R2 / R3, all points -> inliers: rabbit 40 % / 5 mm 0.522 / 0.412 -> 0.374 /
+    0.347, 60 % / 5 mm 0.893 / 0.893 -> 0.683 / 0.630; Max Planck 40 % / 3 mm 0.304 / 0.249 ->
+    0.228 / 0.216, 60 % / 5 mm 0.908 / 0.908 -> 0.561 / 0.494; box 60 % / 5 mm 0.812 / 0.742 ->
+    0.575 / 0.588. R2 got closer in all 13, R3 in 11 (rabbit 20 % / 5 mm 0.252 -> 0.259, Max
+    Planck 20 % / 5 mm level at 0.165). Where it loses: 1,500 points of the bumpy ellipsoid of
+    ``tests/img_core/test_global_coarse.py``, 60 % moved by up to 0.06 (reading 0.55), R1 0.018
+    from the truth: R2 0.0039 from it on all points, 0.0053 on the inliers; with 700 points
+    moved by up to 0.12 (0.70) the inliers win, 0.0049 against 0.0103."""
+    outlier_factors: tuple[float, ...] = (2.0, 1.5, 1.0, 0.75, 0.5)
+    """Robust-std factors of the points' distance to R1 tried in turn on a cloud noisier than
+    ``max_noise`` (:func:`img_core.inliers.clean_share`); the first whose inliers read within
+    ``max_noise`` is used. When none does, all points are. Empty: always all points."""
     residual: bool = True
     """Each MLP learns the displacement of its local mesh from R1 (output added to the unenlarged
     input, last layer zeroed so training starts at R1) instead of its position; it converges in
@@ -121,6 +142,9 @@ class CoarseConfig:
                              f"{self.epochs} and {self.refine_epochs}")
         if not self.sample_ratio > 0:
             raise InputError(f"coarse sample_ratio must be > 0, got {self.sample_ratio}")
+        if not self.max_noise >= 0 or not all(f > 0 for f in self.outlier_factors):
+            raise InputError("coarse max_noise must be >= 0 and outlier_factors positive, got "
+                             f"{self.max_noise} and {self.outlier_factors}")
         if not 0.0 <= self.closest_point_share <= 1.0:
             raise InputError("coarse closest_point_share must be in [0, 1], "
                              f"got {self.closest_point_share}")
@@ -143,6 +167,10 @@ class CoarseResult:
     """Tangential relaxation iterations applied to R2."""
     samples: int = 0
     """Lloyd samples drawn, over all trained local meshes (``CoarseConfig.sample_ratio``)."""
+    noise: float = 0.0
+    """The cloud's noise in point spacings (:func:`img_core.inliers.noise_spacings`)."""
+    outliers: int = 0
+    """Points left out as outliers of a noisy cloud (``CoarseConfig.max_noise``)."""
 
 
 def pass_epochs(config: CoarseConfig, n_vertices: int) -> tuple[int, int]:
@@ -212,6 +240,16 @@ def coarse_mapping(
     """
     local = reference.coarse
     epochs, refine_epochs = pass_epochs(config, r1.shape[0])
+    noise = noise_spacings(points)
+    n_all = len(points)
+    if noise > config.max_noise and config.outlier_factors:
+        share = clean_share(points, r1, reference.faces, config.max_noise,
+                            config.outlier_factors, "coarse", max(config.min_points, MIN_INLIERS))
+        if share is None:
+            log.info("coarse: cloud noise %.3f point spacings > max_noise %.3f and no share of "
+                     "it is cleaner; training on all points", noise, config.max_noise)
+        else:
+            points = share.points
     nearest, clouds = split_cloud(points, r1, local.members)
     weight_of = []
     for i in range(len(local)):
@@ -240,7 +278,8 @@ def coarse_mapping(
         kept.append(i)
     if not patches:
         log.warning("coarse mapping: no local cloud has %d points; R2 = R1", config.min_points)
-        return CoarseResult(vertices=r1.copy(), loss=float("nan"), trained=0)
+        return CoarseResult(vertices=r1.copy(), loss=float("nan"), trained=0, noise=noise,
+                            outliers=n_all - len(points))
 
     # Fixed correspondences: each sample on C_i <-> a point of X_i (solved once, then frozen).
     as_t = lambda a: torch.as_tensor(a, dtype=torch.float32, device=device)  # noqa: E731
@@ -313,7 +352,8 @@ def coarse_mapping(
             vertices, kept_r1 = r1.copy(), True
     return CoarseResult(vertices=vertices, loss=float(final.mean()), trained=len(patches),
                         kept_r1=kept_r1, epochs=(epochs, refine_epochs),
-                        relax_iterations=n_relax, samples=sum(len(p.samples) for p in patches))
+                        relax_iterations=n_relax, samples=sum(len(p.samples) for p in patches),
+                        noise=noise, outliers=n_all - len(points))
 
 
 def _fuse_vertices(model, patches, kept, reference, r1, config, as_t) -> np.ndarray:

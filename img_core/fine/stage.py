@@ -28,7 +28,7 @@ held out and a mesh whose network does not bring them closer to the cloud keeps 
 (``holdout``); R3 - R2 may not change any edge by more than its length (``max_strain``), and the
 displacement is halved around every self-intersection R2 does not have until none is left
 (``untangle``), so R3 never has more self-intersections than R2. On a cloud noisier than
-``max_noise`` the stage trains on the points near R2 only (``drop_outliers``), or keeps R2.
+``max_noise`` the stage trains on the points near R2 only (:mod:`img_core.inliers`), or keeps R2.
 """
 
 from __future__ import annotations
@@ -47,13 +47,9 @@ from img_core.fine.config import FineConfig
 from img_core.fine.fusion import fuse_top_k
 from img_core.fine.local_meshes import LocalMeshes, build_local_meshes, local_faces
 from img_core.fine.safeguard import limit_strain, untangle
-from img_core.fine.surface import (
-    fit_surface,
-    project_to_local_quadrics,
-    sample_surface,
-    surface_noise,
-)
-from img_core.metrics import pm_distance_to_points, point_to_mesh
+from img_core.fine.surface import fit_surface, project_to_local_quadrics, sample_surface
+from img_core.inliers import MIN_INLIERS, clean_share, noise_spacings
+from img_core.metrics import pm_distance_to_points
 from img_core.mlp import BatchedMLP, FixedTargets, pad_sets, train_fixed
 from img_core.reference import ReferenceMesh
 from img_core.sampling import lloyd_samples
@@ -296,18 +292,19 @@ def fine_mapping(
     dev = torch.device(device)
     t0 = time.perf_counter()
     spacing = point_spacing(p)
-    noise = surface_noise(p) / max(spacing, 1e-300)
+    noise = noise_spacings(p, spacing)
     n_outliers = 0
     if noise > cfg.max_noise:
-        share = _clean_share(p, r2, reference.faces, cfg)
+        share = clean_share(p, r2, reference.faces, cfg.max_noise, cfg.outlier_factors, "fine",
+                            max(cfg.min_points, MIN_INLIERS))
         if share is None:
             log.info("fine: cloud noise %.3f point spacings > max_noise %.3f and no share of "
                      "it is cleaner; keeping R2", noise, cfg.max_noise)
             return FineResult(r2.copy(), 0.0, 0, 0, np.zeros((0, 2), np.int64), 0.0, 0.0,
                               {"divide": time.perf_counter() - t0, "prepare": 0.0,
                                "train": 0.0, "fuse": 0.0}, r2.copy(), 0, 0, True, noise, True)
-        n_outliers = len(p) - len(share[0])
-        p, spacing = share
+        n_outliers = len(p) - len(share.points)
+        p, spacing = share.points, share.spacing
     tau = default_tau_e(p, cfg, spacing)
     blocks = divide_into_blocks(p, tau, cfg)
     lm = build_local_meshes(p, blocks, reference.directions, reference.faces, r2, cfg)
@@ -391,41 +388,6 @@ def fine_mapping(
                       float(loss2.mean()),
                       {"divide": t1 - t0, "prepare": t2 - t1, "train": t3 - t2, "fuse": t4 - t3},
                       fused_r3, reverted, rejected, kept_r2, noise, False, n_outliers)
-
-
-def _clean_share(points: np.ndarray, r2: np.ndarray, faces: np.ndarray,
-                 cfg: FineConfig) -> tuple[np.ndarray, float] | None:
-    """The largest inlier set of ``cfg.outlier_factors`` whose noise is within ``max_noise``,
-    with its point spacing; None when there is none."""
-    d = point_to_mesh(points, r2, faces)
-    for factor in cfg.outlier_factors:
-        inliers = points[_within(d, factor)]
-        if len(inliers) < max(cfg.min_points, 100):
-            return None
-        spacing = point_spacing(inliers)
-        noise = surface_noise(inliers) / max(spacing, 1e-300)
-        log.info("fine: %d of %d points within %g robust stds of R2, noise %.3f spacings",
-                 len(inliers), len(points), factor, noise)
-        if noise <= cfg.max_noise:
-            return inliers, spacing
-    return None
-
-
-def _within(distances: np.ndarray, factor: float) -> np.ndarray:
-    """(N,) bool: distances below ``factor`` robust stds (1.4826 x their median)."""
-    return distances < factor * 1.4826 * np.median(distances)
-
-
-def drop_outliers(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
-                  factor: float) -> np.ndarray:
-    """The points of ``points: (N, 3)`` within ``factor`` robust stds of the mesh (M, 3).
-
-    The std is 1.4826 x the median point-to-triangle distance. R2 already follows the surface
-    to a fraction of the noise, so the points it leaves far away are the noisy ones: on Max
-    Planck with noise 40 % / 3 mm, factor 2 keeps 1,921 of 2,500 points (76 % of them
-    unmoved, against 60 % in the cloud) and their noise falls from 0.40 to 0.14 spacings.
-    """
-    return points[_within(point_to_mesh(points, vertices, faces), factor)]
 
 
 def cloud_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,

@@ -16,9 +16,9 @@ from img_core.fine.stage import (
     _improves,
     _Local,
     cloud_distance,
-    drop_outliers,
     fine_mapping,
 )
+from img_core.inliers import drop_outliers
 from img_core.metrics import pm_distance, pm_distance_to_points, self_intersections
 from img_core.reference import geodesic_icosphere, icosphere_reference
 from img_core.sampling import fibonacci_sphere

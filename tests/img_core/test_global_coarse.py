@@ -235,3 +235,33 @@ def test_coarse_mapping_keeps_an_r1_it_cannot_improve():
     assert not shaken.kept_r1
     assert point_to_mesh(points, shaken.vertices, ref.faces).mean() > point_to_mesh(
         points, r1, ref.faces).mean()
+
+
+def test_coarse_mapping_trains_on_the_inliers_of_a_noisy_cloud():
+    """60 % of the points moved by up to 0.12 (about 2.5 point spacings), R1 a little inside
+    the surface: fitted to all points the local MLPs follow the moved ones; fitted to the points
+    near R1 they end twice as close to the surface the cloud came from (0.0049 against 0.0103
+    here). A clean cloud reads under max_noise and loses no points."""
+    ref = icosphere_reference(642)
+    truth = _bumpy(700, 6)
+    rng = np.random.default_rng(7)
+    moved = rng.choice(len(truth), 420, replace=False)
+    points = truth.copy()
+    points[moved] += rng.uniform(-0.12, 0.12, (len(moved), 3))
+    u = ref.directions  # the bumpy surface along each reference direction, shrunk 3 %
+    r1 = 0.97 * u * AXES * (1 + 0.12 * np.sin(3 * u[:, :1]) * np.cos(3 * u[:, 1:2])) / 1.12
+    cfg = CoarseConfig(epochs=40)
+    run = lambda c, p: coarse_mapping(  # noqa: E731
+        p, ref, r1, c, SinkhornConfig(), torch.Generator().manual_seed(0),
+        np.random.default_rng(0), CPU)
+    inliers, every = run(cfg, points), run(replace(cfg, max_noise=np.inf), points)
+    assert inliers.noise > cfg.max_noise and 0 < inliers.outliers < len(moved)
+    assert every.outliers == 0 and every.noise == inliers.noise
+    to_truth = {k: point_to_mesh(truth, r.vertices, ref.faces).mean()
+                for k, r in (("inliers", inliers), ("every", every))}
+    assert to_truth["inliers"] < 0.7 * to_truth["every"]
+    assert to_truth["inliers"] < 0.5 * point_to_mesh(truth, r1, ref.faces).mean()
+    clean = run(cfg, truth)
+    assert clean.noise < cfg.max_noise and clean.outliers == 0
+    with pytest.raises(InputError, match="outlier_factors"):
+        CoarseConfig(outlier_factors=(2.0, 0.0))

@@ -1,0 +1,66 @@
+"""Inliers of a noisy cloud: robust-std cut, noise reading, the clean share near a mesh."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from img_core.inliers import clean_share, noise_spacings, within
+from img_core.reference import icosphere_reference
+
+AXES = np.array([0.9, 0.6, 0.45])
+
+
+def _ellipsoid(n: int, seed: int) -> np.ndarray:
+    d = np.random.default_rng(seed).normal(size=(n, 3))
+    return d / np.linalg.norm(d, axis=1, keepdims=True) * AXES
+
+
+def _moved(points: np.ndarray, share: float, amplitude: float, seed: int):
+    """``share`` of the points moved uniformly by up to ``amplitude`` per axis, and the mask."""
+    rng = np.random.default_rng(seed)
+    moved = np.zeros(len(points), bool)
+    moved[rng.choice(len(points), int(share * len(points)), replace=False)] = True
+    out = points.copy()
+    out[moved] += rng.uniform(-amplitude, amplitude, (int(moved.sum()), 3))
+    return out, moved
+
+
+def _mesh_on_ellipsoid():
+    ref = icosphere_reference(2562)
+    u = ref.directions
+    return u / np.sqrt(((u / AXES) ** 2).sum(axis=1))[:, None], ref.faces
+
+
+def test_within_cuts_at_factor_robust_stds_of_the_median():
+    d = np.array([1.0] * 9 + [2.9, 3.0, 10.0])  # median 1: robust std 1.4826
+    np.testing.assert_array_equal(within(d, 2.0), [True] * 10 + [False, False])
+    assert within(d, 10.0).all()
+
+
+def test_noise_reading_is_low_on_a_clean_surface_and_high_with_moved_points():
+    clean = _ellipsoid(2500, 0)
+    noisy, _ = _moved(clean, 0.6, 0.05, 1)
+    assert noise_spacings(clean) < 0.05
+    assert noise_spacings(noisy) > 0.4
+    # in point spacings: the reading does not change with the cloud's scale
+    assert np.isclose(noise_spacings(10 * noisy), noise_spacings(noisy))
+
+
+def test_clean_share_keeps_the_unmoved_points_and_reads_within_max_noise():
+    vertices, faces = _mesh_on_ellipsoid()
+    noisy, moved = _moved(_ellipsoid(2500, 2), 0.6, 0.05, 3)
+    share = clean_share(noisy, vertices, faces, 0.25, (2.0, 1.5, 1.0, 0.75, 0.5), "test")
+    assert share is not None and share.noise <= 0.25
+    kept = {tuple(p) for p in share.points}
+    assert all(tuple(p) in kept for p in noisy[~moved])
+    assert sum(tuple(p) in kept for p in noisy[moved]) < 0.5 * moved.sum()
+    assert share.factor in (2.0, 1.5, 1.0, 0.75, 0.5)
+    assert np.isclose(share.noise, noise_spacings(share.points))
+
+
+def test_clean_share_is_none_when_no_factor_gets_clean_enough_or_too_few_points_stay():
+    vertices, faces = _mesh_on_ellipsoid()
+    noisy, _ = _moved(_ellipsoid(2500, 4), 0.6, 0.05, 5)
+    assert clean_share(noisy, vertices, faces, 0.0, (2.0,), "test") is None
+    assert clean_share(noisy, vertices, faces, 0.25, (2.0,), "test", min_points=3000) is None
+    assert clean_share(noisy, vertices, faces, 0.25, (), "test") is None
