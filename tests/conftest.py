@@ -23,3 +23,20 @@ def _holed_cube(per_side: int, half: float, hole: float) -> np.ndarray:
 def holed_cube() -> Callable[[int, float, float], np.ndarray]:
     """``holed_cube(per_side, half, hole)``: a cube's face grids with a hole in the bottom."""
     return _holed_cube
+
+
+def _move_points(points: np.ndarray, rng: np.random.Generator, share: float,
+                 amplitude: float) -> tuple[np.ndarray, np.ndarray]:
+    """A copy of ``points`` (N, 3) with ``share`` of them moved by U[-amplitude, amplitude] per
+    coordinate (the paper's noise model), and the (N,) bool mask of the moved ones."""
+    noisy = points.copy()
+    moved = np.zeros(len(points), bool)
+    moved[rng.choice(len(points), int(share * len(points)), replace=False)] = True
+    noisy[moved] += rng.uniform(-amplitude, amplitude, (int(moved.sum()), 3))
+    return noisy, moved
+
+
+@pytest.fixture
+def move_points() -> Callable[..., tuple[np.ndarray, np.ndarray]]:
+    """``move_points(points, rng, share, amplitude)``: noisy copy and the moved-point mask."""
+    return _move_points

@@ -133,34 +133,26 @@ def test_a_noisy_cloud_returns_r2_untrained(case):
     assert not clean.skipped and clean.noise < FineConfig().max_noise and clean.outliers == 0
 
 
-def _noisy_ellipsoid(points, rng, share=0.4, amplitude=0.05):
-    noisy = points.copy()
-    moved = np.zeros(len(points), bool)
-    moved[rng.choice(len(points), int(share * len(points)), replace=False)] = True
-    noisy[moved] += rng.uniform(-amplitude, amplitude, (int(moved.sum()), 3))
-    return noisy, moved
-
-
-def test_drop_outliers_keeps_the_points_on_the_mesh():
+def test_drop_outliers_keeps_the_points_on_the_mesh(move_points):
     """40 % of the points moved by up to 0.05: every unmoved point stays, most moved ones go."""
     rng = np.random.default_rng(8)
     ref = icosphere_reference(642)
     d = rng.normal(size=(1500, 3))
-    noisy, moved = _noisy_ellipsoid(d / np.linalg.norm(d, axis=1, keepdims=True), rng)
+    noisy, moved = move_points(d / np.linalg.norm(d, axis=1, keepdims=True), rng, 0.4, 0.05)
     kept = drop_outliers(noisy, ref.directions, ref.faces, 2.0)
     kept_set = {tuple(p) for p in kept}
     assert all(tuple(p) in kept_set for p in noisy[~moved])
     assert sum(tuple(p) in kept_set for p in noisy[moved]) < 0.3 * moved.sum()
 
 
-def test_a_noisy_cloud_is_refined_from_its_inliers(case):
+def test_a_noisy_cloud_is_refined_from_its_inliers(case, move_points):
     """With R2 already close (a 1.5 % bump), the points far from it are dropped, the rest is
     clean enough for the quadric targets, and R3 gets closer to the true surface."""
     ref, points, _, tv, tf = case
     u = ref.directions
     on = u / np.sqrt(((u / AXES) ** 2).sum(axis=1))[:, None]
     r2 = on * (1 + 0.015 * np.sin(3 * u[:, 0]) * np.cos(2 * u[:, 1]))[:, None]
-    noisy, moved = _noisy_ellipsoid(points, np.random.default_rng(5))
+    noisy, moved = move_points(points, np.random.default_rng(5), 0.4, 0.05)
     res = fine_mapping(noisy, ref, r2, FineConfig(epochs=30, max_rows_per_chunk=3000),
                        generator=torch.Generator().manual_seed(3))
     assert not res.skipped and res.noise > FineConfig().max_noise

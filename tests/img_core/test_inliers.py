@@ -15,16 +15,6 @@ def _ellipsoid(n: int, seed: int) -> np.ndarray:
     return d / np.linalg.norm(d, axis=1, keepdims=True) * AXES
 
 
-def _moved(points: np.ndarray, share: float, amplitude: float, seed: int):
-    """``share`` of the points moved uniformly by up to ``amplitude`` per axis, and the mask."""
-    rng = np.random.default_rng(seed)
-    moved = np.zeros(len(points), bool)
-    moved[rng.choice(len(points), int(share * len(points)), replace=False)] = True
-    out = points.copy()
-    out[moved] += rng.uniform(-amplitude, amplitude, (int(moved.sum()), 3))
-    return out, moved
-
-
 def _mesh_on_ellipsoid():
     ref = icosphere_reference(2562)
     u = ref.directions
@@ -37,18 +27,18 @@ def test_within_cuts_at_factor_robust_stds_of_the_median():
     assert within(d, 10.0).all()
 
 
-def test_noise_reading_is_low_on_a_clean_surface_and_high_with_moved_points():
+def test_noise_reading_is_low_on_a_clean_surface_and_high_with_moved_points(move_points):
     clean = _ellipsoid(2500, 0)
-    noisy, _ = _moved(clean, 0.6, 0.05, 1)
+    noisy, _ = move_points(clean, np.random.default_rng(1), 0.6, 0.05)
     assert noise_spacings(clean) < 0.05
     assert noise_spacings(noisy) > 0.4
     # in point spacings: the reading does not change with the cloud's scale
     assert np.isclose(noise_spacings(10 * noisy), noise_spacings(noisy))
 
 
-def test_clean_share_keeps_the_unmoved_points_and_reads_within_max_noise():
+def test_clean_share_keeps_the_unmoved_points_and_reads_within_max_noise(move_points):
     vertices, faces = _mesh_on_ellipsoid()
-    noisy, moved = _moved(_ellipsoid(2500, 2), 0.6, 0.05, 3)
+    noisy, moved = move_points(_ellipsoid(2500, 2), np.random.default_rng(3), 0.6, 0.05)
     share = clean_share(noisy, vertices, faces, 0.25, (2.0, 1.5, 1.0, 0.75, 0.5), "test")
     assert share is not None and share.noise <= 0.25
     kept = {tuple(p) for p in share.points}
@@ -58,9 +48,10 @@ def test_clean_share_keeps_the_unmoved_points_and_reads_within_max_noise():
     assert np.isclose(share.noise, noise_spacings(share.points))
 
 
-def test_clean_share_is_none_when_no_factor_gets_clean_enough_or_too_few_points_stay():
+def test_clean_share_is_none_when_no_factor_gets_clean_enough_or_too_few_points_stay(
+        move_points):
     vertices, faces = _mesh_on_ellipsoid()
-    noisy, _ = _moved(_ellipsoid(2500, 4), 0.6, 0.05, 5)
+    noisy, _ = move_points(_ellipsoid(2500, 4), np.random.default_rng(5), 0.6, 0.05)
     assert clean_share(noisy, vertices, faces, 0.0, (2.0,), "test") is None
     assert clean_share(noisy, vertices, faces, 0.25, (2.0,), "test", min_points=3000) is None
     assert clean_share(noisy, vertices, faces, 0.25, (), "test") is None
