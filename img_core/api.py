@@ -227,7 +227,8 @@ def generate(
                     "untangled_vertices": f.untangled, "rejected_local_meshes": f.rejected,
                     "loss_first_pass": f.loss_first, "kept_coarse": f.kept_r2,
                     "noise_spacings": f.noise, "skipped_noisy": f.skipped,
-                    "outliers_left_out": f.outliers, "filled_vertices": n_filled,
+                    "outliers_left_out": f.outliers, "isolated_left_out": f.isolated,
+                    "filled_vertices": n_filled,
                     **counted,
                 },
             )

@@ -5,6 +5,10 @@ reads noisier than their ``max_noise``. A mesh fitted to a noisy cloud lies amon
 so the points it leaves far away are the moved ones: on Max Planck with noise 40 % / 3 mm the
 points within 2 robust stds of R2 are 1,921 of 2,500 (76 % of them unmoved, against 60 % in
 the cloud) and their noise falls from 0.40 to 0.14 point spacings.
+
+Sparse noise, a share of points moved off a surface the others lie on exactly, reads low by that
+median-based measure. :func:`isolated_outliers` finds its points one by one instead: each stands
+off the mesh by far more than its neighbours do.
 """
 
 from __future__ import annotations
@@ -13,9 +17,11 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from img_core.fine.blocks import point_spacing
 from img_core.fine.surface import surface_noise
+from img_core.mesh_ops import Surface
 from img_core.metrics import point_to_mesh
 
 log = logging.getLogger(__name__)
@@ -83,3 +89,43 @@ def clean_share(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
         if noise <= max_noise:
             return Inliers(kept, spacing, factor, noise)
     return None
+
+
+def signed_offsets(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(N,) signed distance of each of ``points: (N, 3)`` to the mesh ``(vertices, faces)``:
+    its offset from its closest surface point along that triangle's normal (positive on the
+    side the faces' winding points to)."""
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces)
+    feet, face_ids = Surface(v, f).closest_with_faces(points)
+    normals = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True) + 1e-300
+    return np.einsum("ij,ij->i", np.asarray(points, np.float64) - feet, normals[face_ids])
+
+
+def isolated_outliers(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
+                      factor: float, k: int = 16) -> np.ndarray:
+    """(N,) bool: the points of ``points: (N, 3)`` that stand off a mesh fitted to them by far
+    more than their neighbours do.
+
+    Each point's signed offset from the mesh is compared with the median offset of its ``k``
+    nearest points (itself included). Where the mesh misses the surface a whole neighbourhood is
+    off together, so the difference stays small; a point moved off the surface among unmoved
+    ones stands out alone. A point is flagged when its difference exceeds ``factor`` times both
+    the cloud's robust std of the differences (1.4826 x their median) and its neighbourhood's
+    robust std of the offsets (floored at a quarter of the former, since on an exact plane the
+    unmoved neighbours' spread is 0). Against the coarse meshes of the benchmark (seed 0) at
+    factor 4: 22-26 of the 2,500 points of each clean shape, 353 of the box with noise 20 % / 3
+    mm (343 of them moved), 169 of Max Planck with 20 % / 1 mm (158 moved).
+    """
+    p = np.asarray(points, np.float64)
+    if len(p) < 2 or not np.isfinite(factor):
+        return np.zeros(len(p), bool)
+    offsets = signed_offsets(p, vertices, faces)
+    _, nn = cKDTree(p).query(p, k=min(k, len(p)))
+    around = offsets[nn]
+    centre = np.median(around, axis=1)
+    diff = np.abs(offsets - centre)
+    scale = max(1.4826 * float(np.median(diff)), 1e-12 * float(np.ptp(p, axis=0).max()))
+    spread = 1.4826 * np.median(np.abs(around - centre[:, None]), axis=1)
+    return (diff > factor * scale) & (diff > factor * np.maximum(spread, 0.25 * scale))

@@ -57,6 +57,13 @@ class Surface:
         closest = self._scene.compute_closest_points(self._query(points))["points"].numpy()
         return closest.astype(np.float64) + self._centre
 
+    def closest_with_faces(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 3) float64 closest surface points of ``points: (N, 3)`` and (N,) int64 the
+        triangle each lies on."""
+        found = self._scene.compute_closest_points(self._query(points))
+        feet = found["points"].numpy().astype(np.float64) + self._centre
+        return feet, found["primitive_ids"].numpy().astype(np.int64)
+
     def distance(self, points: np.ndarray) -> np.ndarray:
         """(N,) float64: the distance of each of ``points: (N, 3)`` to the surface."""
         return self._scene.compute_distance(self._query(points)).numpy().astype(np.float64)

@@ -128,6 +128,23 @@ class FineConfig:
     returned. Empty: no removal. Inlier noise in spacings at f = 2 / 1 / 0.5 (bench R2 meshes):
     Max Planck 40 % / 3 mm 0.15 / 0.09 / 0.07, bunny 40 % / 5 mm 0.28 / 0.19 / 0.16, bunny
     60 % / 5 mm 0.54 / 0.34 / 0.22."""
+    isolated_factor: float = 4.0
+    """On a cloud that reads within ``max_noise``, the points whose offset from R2 differs from
+    their neighbours' by more than this many robust stds (:func:`img_core.inliers.
+    isolated_outliers`) are left out, when they are at least ``isolated_share`` of the cloud;
+    inf: never. The noise reading is a median, and sparse noise (a share of points moved off a
+    surface the rest lie on exactly) reads low under it: the box with 20 % of its points moved
+    by up to 3 mm reads 0.10 spacings, less than the clean bunny's 0.12. On all points the
+    quadric targets followed the moved points: R2's vertices projected onto them lay 0.34 mm
+    from the box, R2 itself 0.20. From the benchmark's coarse meshes (seed 0, 2,562 vertices),
+    fine PM in mm, all points -> factor 6 -> factor 4 (R2): box 20 % / 3 mm 0.265 -> 0.185 ->
+    see docs (0.197), box 40 % / 1 mm 0.235 -> 0.228 -> 0.216 (0.201), Max Planck 20 % / 1 mm
+    0.144 -> 0.135 -> see docs (0.139), bunny 20 % / 3 mm 0.271 -> 0.255 -> 0.245 (0.264). The
+    clean shapes flag 22-26 points at 4, under ``isolated_share``, so they are untouched."""
+    isolated_share: float = 0.02
+    """The isolated outliers are left out only when they are at least this share of the cloud:
+    a clean cloud's few flagged points are where R2 bends sharply, not noise (dropping the 95
+    that a global-only test flagged on clean Max Planck cost 0.013 mm)."""
     vertex_rows: float = 2.0
     """The alpha term uses at most this many vertices per local-cloud point (random subset)."""
     epochs: int = 150

@@ -48,7 +48,7 @@ from img_core.fine.fusion import fuse_top_k
 from img_core.fine.local_meshes import LocalMeshes, build_local_meshes, local_faces
 from img_core.fine.safeguard import limit_strain, untangle
 from img_core.fine.surface import fit_surface, project_to_local_quadrics, sample_surface
-from img_core.inliers import MIN_INLIERS, clean_share, noise_spacings
+from img_core.inliers import MIN_INLIERS, clean_share, isolated_outliers, noise_spacings
 from img_core.metrics import pm_distance_to_points
 from img_core.mlp import BatchedMLP, FixedTargets, pad_sets, train_fixed
 from img_core.reference import ReferenceMesh
@@ -97,6 +97,8 @@ class FineResult:
     """The noise exceeded ``FineConfig.max_noise``: nothing was trained, R3 = R2."""
     outliers: int = 0
     """Points left out as outliers of a noisy cloud (``FineConfig.outlier_factors``)."""
+    isolated: int = 0
+    """Points left out as isolated outliers (``FineConfig.isolated_factor``)."""
 
     @property
     def loss(self) -> float:
@@ -293,7 +295,8 @@ def fine_mapping(
     t0 = time.perf_counter()
     spacing = point_spacing(p)
     noise = noise_spacings(p, spacing)
-    n_outliers = 0
+    n_outliers = n_isolated = 0
+    gate_noise = noise
     if noise > cfg.max_noise:
         share = clean_share(p, r2, reference.faces, cfg.max_noise, cfg.outlier_factors, "fine",
                             max(cfg.min_points, MIN_INLIERS))
@@ -305,6 +308,9 @@ def fine_mapping(
                                "train": 0.0, "fuse": 0.0}, r2.copy(), 0, 0, True, noise, True)
         n_outliers = len(p) - len(share.points)
         p, spacing = share.points, share.spacing
+    else:
+        p, spacing, gate_noise, n_isolated = _drop_isolated(p, r2, reference.faces, cfg, spacing,
+                                                            noise)
     tau = default_tau_e(p, cfg, spacing)
     blocks = divide_into_blocks(p, tau, cfg)
     lm = build_local_meshes(p, blocks, reference.directions, reference.faces, r2, cfg)
@@ -367,7 +373,7 @@ def fine_mapping(
                           cfg.top_k, fallback=r2)
     r3 = fused_r3
     if (cfg.final_projection and cfg.surface_targets == "local"
-            and noise <= cfg.final_max_noise):
+            and gate_noise <= cfg.final_max_noise):
         r3 = limit_strain(r2, r3, reference.faces, cfg.max_strain)
         onto, resid = quadric_targets(p, r3, cfg, residuals=True, final=True)
         share = np.clip(1.0 - resid / max(cfg.final_crease * spacing, 1e-300), 0.0, 1.0)
@@ -387,7 +393,23 @@ def fine_mapping(
     return FineResult(r3, tau, blocks.count, lm.count, sizes, float(loss1.mean()),
                       float(loss2.mean()),
                       {"divide": t1 - t0, "prepare": t2 - t1, "train": t3 - t2, "fuse": t4 - t3},
-                      fused_r3, reverted, rejected, kept_r2, noise, False, n_outliers)
+                      fused_r3, reverted, rejected, kept_r2, noise, False, n_outliers,
+                      n_isolated)
+
+
+def _drop_isolated(points: np.ndarray, r2: np.ndarray, faces: np.ndarray, cfg: FineConfig,
+                   spacing: float, noise: float) -> tuple[np.ndarray, float, float, int]:
+    """The cloud without its isolated outliers (``FineConfig.isolated_factor``) when they are
+    at least ``isolated_share`` of it: (points, spacing, noise, points left out)."""
+    drop = isolated_outliers(points, r2, faces, cfg.isolated_factor)
+    n = int(drop.sum())
+    if n == 0 or n < cfg.isolated_share * len(points) or \
+            len(points) - n < max(cfg.min_points, MIN_INLIERS):
+        return points, spacing, noise, 0
+    kept = points[~drop]
+    spacing = point_spacing(kept)
+    log.info("fine: %d isolated outliers of %d points left out", n, len(points))
+    return kept, spacing, noise_spacings(kept, spacing), n
 
 
 def cloud_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,

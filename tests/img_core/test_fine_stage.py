@@ -131,6 +131,7 @@ def test_a_noisy_cloud_returns_r2_untrained(case):
     assert np.array_equal(res.vertices, r2) and res.n_local == 0
     clean = fine_mapping(points, ref, r2, FineConfig(epochs=0))
     assert not clean.skipped and clean.noise < FineConfig().max_noise and clean.outliers == 0
+    assert clean.isolated == 0
 
 
 def test_drop_outliers_keeps_the_points_on_the_mesh(move_points):
@@ -145,20 +146,39 @@ def test_drop_outliers_keeps_the_points_on_the_mesh(move_points):
     assert sum(tuple(p) in kept_set for p in noisy[moved]) < 0.3 * moved.sum()
 
 
-def test_a_noisy_cloud_is_refined_from_its_inliers(case, move_points):
-    """With R2 already close (a 1.5 % bump), the points far from it are dropped, the rest is
-    clean enough for the quadric targets, and R3 gets closer to the true surface."""
+def _fine_on_moved(case, move_points, share: float, amplitude: float, seed: int):
+    """Fine mapping from an R2 already close to the surface (R0 on the ellipsoid plus a smooth
+    1.5 % bump) on the case's points with ``share`` of them moved by up to ``amplitude``.
+    Returns the result, the moved mask, and whether R3 is closer to the truth than R2."""
     ref, points, _, tv, tf = case
     u = ref.directions
     on = u / np.sqrt(((u / AXES) ** 2).sum(axis=1))[:, None]
     r2 = on * (1 + 0.015 * np.sin(3 * u[:, 0]) * np.cos(2 * u[:, 1]))[:, None]
-    noisy, moved = move_points(points, np.random.default_rng(5), 0.4, 0.05)
+    noisy, moved = move_points(points, np.random.default_rng(seed), share, amplitude)
     res = fine_mapping(noisy, ref, r2, FineConfig(epochs=30, max_rows_per_chunk=3000),
                        generator=torch.Generator().manual_seed(3))
-    assert not res.skipped and res.noise > FineConfig().max_noise
-    assert 0.5 * moved.sum() < res.outliers < moved.sum() + 0.05 * len(points)
-    assert pm_distance(res.vertices, ref.faces, tv, tf).value < pm_distance(
+    closer = pm_distance(res.vertices, ref.faces, tv, tf).value < pm_distance(
         r2, ref.faces, tv, tf).value
+    return res, moved, closer
+
+
+def test_a_noisy_cloud_is_refined_from_its_inliers(case, move_points):
+    """With R2 already close, the points far from it are dropped, the rest is clean enough for
+    the quadric targets, and R3 gets closer to the true surface."""
+    res, moved, closer = _fine_on_moved(case, move_points, 0.4, 0.05, 5)
+    assert not res.skipped and res.noise > FineConfig().max_noise
+    assert 0.5 * moved.sum() < res.outliers < moved.sum() + 0.05 * len(case[1])
+    assert closer
+
+
+def test_sparse_noise_that_reads_low_is_refined_without_its_isolated_points(case, move_points):
+    """20 % of the points moved by up to 0.03 (half a point spacing): the median-based noise
+    reading stays under max_noise, so every point would train; the moved ones that stand off
+    R2 alone are left out instead, and R3 gets closer to the true surface."""
+    res, moved, closer = _fine_on_moved(case, move_points, 0.2, 0.03, 6)
+    assert not res.skipped and res.noise < FineConfig().max_noise and res.outliers == 0
+    assert 0.3 * moved.sum() < res.isolated <= 1.01 * moved.sum()
+    assert closer
 
 
 def test_the_two_sided_cloud_distance_does_not_reward_vertices_off_the_surface():

@@ -1,10 +1,18 @@
-"""Inliers of a noisy cloud: robust-std cut, noise reading, the clean share near a mesh."""
+"""Inliers of a noisy cloud: robust-std cut, noise reading, the clean share near a mesh, the
+isolated outliers of sparse noise."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from img_core.inliers import clean_share, noise_spacings, within
+from img_core.inliers import (
+    clean_share,
+    isolated_outliers,
+    noise_spacings,
+    signed_offsets,
+    within,
+)
+from img_core.metrics import point_to_mesh
 from img_core.reference import icosphere_reference
 
 AXES = np.array([0.9, 0.6, 0.45])
@@ -55,3 +63,40 @@ def test_clean_share_is_none_when_no_factor_gets_clean_enough_or_too_few_points_
     assert clean_share(noisy, vertices, faces, 0.0, (2.0,), "test") is None
     assert clean_share(noisy, vertices, faces, 0.25, (2.0,), "test", min_points=3000) is None
     assert clean_share(noisy, vertices, faces, 0.25, (), "test") is None
+
+
+def test_signed_offsets_are_positive_outside_a_closed_mesh_and_negative_inside():
+    vertices, faces = _mesh_on_ellipsoid()
+    on = _ellipsoid(200, 6)
+    out = signed_offsets(1.05 * on, vertices, faces)
+    inside = signed_offsets(0.95 * on, vertices, faces)
+    assert (out > 0).all() and (inside < 0).all()
+    # the size is the distance to the surface where the closest point lies inside a triangle,
+    # and less (its normal component) where it lies on an edge
+    dist = point_to_mesh(1.05 * on, vertices, faces)
+    assert (np.abs(out) <= dist + 1e-5).all()
+    assert np.median(np.abs(dist - np.abs(out))) < 1e-5
+    assert 0.01 < np.median(out) < 0.05
+
+
+def test_isolated_outliers_finds_the_points_moved_off_a_surface_the_rest_lie_on(move_points):
+    vertices, faces = _mesh_on_ellipsoid()
+    clean = _ellipsoid(2500, 7)
+    noisy, moved = move_points(clean, np.random.default_rng(8), 0.2, 0.05)
+    flagged = isolated_outliers(noisy, vertices, faces, 4.0)
+    far = moved & (np.abs(signed_offsets(noisy, vertices, faces)) > 0.01)
+    assert flagged[far].mean() > 0.9  # those moved by more than a fifth of the amplitude
+    # a chord's sag makes a few unmoved points stand out: far under FineConfig.isolated_share
+    assert flagged[~moved].mean() < 0.005
+    assert isolated_outliers(clean, vertices, faces, 4.0).mean() < 0.005
+
+
+def test_isolated_outliers_leaves_a_region_the_mesh_misses_as_a_whole():
+    """A mesh 3 % too small over a whole cap: every point there stands off it, together."""
+    vertices, faces = _mesh_on_ellipsoid()
+    cap = vertices[:, 0] > 0.5
+    shrunk = vertices.copy()
+    shrunk[cap] *= 0.97
+    flagged = isolated_outliers(_ellipsoid(2500, 9), shrunk, faces, 4.0)
+    assert flagged.mean() < 0.02  # under FineConfig.isolated_share: no points left out
+    assert not isolated_outliers(_ellipsoid(2500, 9), shrunk, faces, np.inf).any()
