@@ -138,9 +138,12 @@ class FineConfig:
     quadric targets followed the moved points: R2's vertices projected onto them lay 0.34 mm
     from the box, R2 itself 0.20. From the benchmark's coarse meshes (seed 0, 2,562 vertices),
     fine PM in mm, all points -> factor 6 -> factor 4 (R2): box 20 % / 3 mm 0.265 -> 0.185 ->
-    see docs (0.197), box 40 % / 1 mm 0.235 -> 0.228 -> 0.216 (0.201), Max Planck 20 % / 1 mm
-    0.144 -> 0.135 -> see docs (0.139), bunny 20 % / 3 mm 0.271 -> 0.255 -> 0.245 (0.264). The
-    clean shapes flag 22-26 points at 4, under ``isolated_share``, so they are untouched."""
+    0.179 (0.197), box 40 % / 1 mm 0.235 -> 0.228 -> 0.216 (0.201), Max Planck 20 % / 1 mm
+    0.144 -> 0.135 -> 0.132 (0.139), bunny 20 % / 3 mm 0.271 -> 0.255 -> 0.245 (0.264). Over the
+    14 noisy grid cells that read within ``max_noise``, fine farther than coarse in 6, 11
+    before; farther than before in 2 (Max Planck 40 % / 1 mm 0.173 -> 0.184, bunny 40 % / 1 mm
+    0.243 -> 0.248); see docs/benchmark.md. The clean shapes flag 22-26 points at 4, under
+    ``isolated_share``, so they are untouched."""
     isolated_share: float = 0.02
     """The isolated outliers are left out only when they are at least this share of the cloud:
     a clean cloud's few flagged points are where R2 bends sharply, not noise (dropping the 95
