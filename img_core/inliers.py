@@ -21,7 +21,7 @@ from scipy.spatial import cKDTree
 
 from img_core.fine.blocks import point_spacing
 from img_core.fine.surface import surface_noise
-from img_core.mesh_ops import Surface
+from img_core.mesh_ops import Surface, face_cross
 from img_core.metrics import point_to_mesh
 
 log = logging.getLogger(__name__)
@@ -98,7 +98,7 @@ def signed_offsets(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) 
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces)
     feet, face_ids = Surface(v, f).closest_with_faces(points)
-    normals = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    normals = face_cross(v, f)
     normals /= np.linalg.norm(normals, axis=1, keepdims=True) + 1e-300
     return np.einsum("ij,ij->i", np.asarray(points, np.float64) - feet, normals[face_ids])
 

@@ -9,10 +9,16 @@ import scipy.sparse as sp
 from img_core.reference import mesh_edges
 
 
+def face_cross(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(F, 3) each triangle's edge cross product: along its normal (by the winding), with twice
+    its area as length."""
+    tri = vertices[faces]
+    return np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+
+
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(V, 3) area-weighted unit vertex normals of a triangle mesh."""
-    tri = vertices[faces]
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    fn = face_cross(vertices, faces)
     vn = np.zeros_like(vertices)
     for k in range(3):
         np.add.at(vn, faces[:, k], fn)
@@ -54,8 +60,7 @@ class Surface:
 
     def closest(self, points: np.ndarray) -> np.ndarray:
         """(N, 3) float64: the surface's closest point to each of ``points: (N, 3)``."""
-        closest = self._scene.compute_closest_points(self._query(points))["points"].numpy()
-        return closest.astype(np.float64) + self._centre
+        return self.closest_with_faces(points)[0]
 
     def closest_with_faces(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(N, 3) float64 closest surface points of ``points: (N, 3)`` and (N,) int64 the
