@@ -140,10 +140,20 @@ class FineConfig:
     fine PM in mm, all points -> factor 6 -> factor 4 (R2): box 20 % / 3 mm 0.265 -> 0.185 ->
     0.179 (0.197), box 40 % / 1 mm 0.235 -> 0.228 -> 0.216 (0.201), Max Planck 20 % / 1 mm
     0.144 -> 0.135 -> 0.132 (0.139), bunny 20 % / 3 mm 0.271 -> 0.255 -> 0.245 (0.264). Over the
-    14 noisy grid cells that read within ``max_noise``, fine farther than coarse in 6, 11
-    before; farther than before in 2 (Max Planck 40 % / 1 mm 0.173 -> 0.184, bunny 40 % / 1 mm
-    0.243 -> 0.248); see docs/benchmark.md. The clean shapes flag 22-26 points at 4, under
+    14 noisy grid cells that read within ``max_noise``, fine farther than coarse in 6 with
+    one round (5 with ``isolated_rounds`` 3), 11 before; farther than before in 2 (Max
+    Planck 40 % / 1 mm 0.173 -> 0.184, bunny 40 % / 1 mm 0.243 -> 0.248); see
+    docs/benchmark.md. The clean shapes flag 22-26 points at 4, under
     ``isolated_share``, so they are untouched."""
+    isolated_rounds: int = 3
+    """Rounds of the isolated-outlier test (:func:`img_core.inliers.isolated_rounds`), each on
+    the points the last one kept, for as long as a round flags at least ``isolated_share`` of
+    them. With many moved points, the least moved hide among each other until the farthest are
+    gone. From the benchmark's coarse meshes (seed 0, 2,562 vertices), fine PM in mm, 1 round
+    -> 3 (points left out): box 40 % / 3 mm 0.356 -> 0.320 (312 -> 421; coarse 0.326), 40 % / 1
+    mm 0.216 -> 0.209 (213 -> 295), 20 % / 1 mm 0.163 -> 0.160, 20 % / 3 mm 0.179 -> 0.180, Max
+    Planck 20 % / 3 mm 0.144 -> 0.139; the other noisy cells stop after one round (see
+    docs/benchmark.md)."""
     isolated_share: float = 0.02
     """The isolated outliers are left out only when they are at least this share of the cloud:
     a clean cloud's few flagged points are where R2 bends sharply, not noise (dropping the 95
@@ -222,6 +232,8 @@ class FineConfig:
         if not self.final_bandwidth_scale > 0:
             raise InputError("fine final_bandwidth_scale must be positive, "
                              f"got {self.final_bandwidth_scale}")
+        if self.isolated_rounds < 1:
+            raise InputError(f"fine isolated_rounds must be >= 1, got {self.isolated_rounds}")
         if not self.final_crease > 0:
             raise InputError(f"fine final_crease must be positive, got {self.final_crease}")
         if not self.residual_gain > 0:

@@ -48,7 +48,7 @@ from img_core.fine.fusion import fuse_top_k
 from img_core.fine.local_meshes import LocalMeshes, build_local_meshes, local_faces
 from img_core.fine.safeguard import limit_strain, untangle
 from img_core.fine.surface import fit_surface, project_to_local_quadrics, sample_surface
-from img_core.inliers import MIN_INLIERS, clean_share, isolated_outliers, noise_spacings
+from img_core.inliers import MIN_INLIERS, clean_share, isolated_rounds, noise_spacings
 from img_core.metrics import pm_distance_to_points
 from img_core.mlp import BatchedMLP, FixedTargets, pad_sets, train_fixed
 from img_core.reference import ReferenceMesh
@@ -399,12 +399,12 @@ def fine_mapping(
 
 def _drop_isolated(points: np.ndarray, r2: np.ndarray, faces: np.ndarray, cfg: FineConfig,
                    spacing: float, noise: float) -> tuple[np.ndarray, float, float, int]:
-    """The cloud without its isolated outliers (``FineConfig.isolated_factor``) when they are
-    at least ``isolated_share`` of it: (points, spacing, noise, points left out)."""
-    drop = isolated_outliers(points, r2, faces, cfg.isolated_factor)
+    """The cloud without its isolated outliers (``FineConfig.isolated_factor``, up to
+    ``isolated_rounds`` rounds): (points, spacing, noise, points left out)."""
+    drop = isolated_rounds(points, r2, faces, cfg.isolated_factor, cfg.isolated_share,
+                           cfg.isolated_rounds, max(cfg.min_points, MIN_INLIERS))
     n = int(drop.sum())
-    if n == 0 or n < cfg.isolated_share * len(points) or \
-            len(points) - n < max(cfg.min_points, MIN_INLIERS):
+    if n == 0:
         return points, spacing, noise, 0
     kept = points[~drop]
     spacing = point_spacing(kept)

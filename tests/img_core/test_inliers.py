@@ -8,6 +8,7 @@ import numpy as np
 from img_core.inliers import (
     clean_share,
     isolated_outliers,
+    isolated_rounds,
     noise_spacings,
     signed_offsets,
     within,
@@ -100,3 +101,19 @@ def test_isolated_outliers_leaves_a_region_the_mesh_misses_as_a_whole():
     flagged = isolated_outliers(_ellipsoid(2500, 9), shrunk, faces, 4.0)
     assert flagged.mean() < 0.02  # under FineConfig.isolated_share: no points left out
     assert not isolated_outliers(_ellipsoid(2500, 9), shrunk, faces, np.inf).any()
+
+
+def test_later_rounds_find_the_moved_points_the_first_round_missed(move_points):
+    """40 % of the points moved: the least moved hide among each other in the first round."""
+    vertices, faces = _mesh_on_ellipsoid()
+    clean = _ellipsoid(2500, 7)
+    noisy, moved = move_points(clean, np.random.default_rng(10), 0.4, 0.05)
+    once = isolated_rounds(noisy, vertices, faces, 4.0, 0.02, 1, 100)
+    np.testing.assert_array_equal(once, isolated_outliers(noisy, vertices, faces, 4.0))
+    thrice = isolated_rounds(noisy, vertices, faces, 4.0, 0.02, 3, 100)
+    assert (thrice | ~once).all()  # the first round's points stay left out
+    assert thrice[moved].sum() > 1.1 * once[moved].sum()
+    assert thrice[~moved].mean() < 0.01
+    # a round that keeps too few points, or flags under the share, leaves nothing out
+    assert not isolated_rounds(noisy, vertices, faces, 4.0, 0.02, 3, 2400).any()
+    assert not isolated_rounds(clean, vertices, faces, 4.0, 0.02, 3, 100).any()
