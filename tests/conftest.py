@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -40,3 +41,26 @@ def _move_points(points: np.ndarray, rng: np.random.Generator, share: float,
 def move_points() -> Callable[..., tuple[np.ndarray, np.ndarray]]:
     """``move_points(points, rng, share, amplitude)``: noisy copy and the moved-point mask."""
     return _move_points
+
+
+@dataclass(frozen=True)
+class Ellipsoid:
+    """The ellipsoid of semi-axes ``axes`` about the origin that several tests fit meshes to."""
+
+    axes: np.ndarray
+
+    def points(self, draws: np.ndarray) -> np.ndarray:
+        """Normal ``draws`` (N, 3) made unit and scaled by the axes: (N, 3) on the ellipsoid."""
+        return draws / np.linalg.norm(draws, axis=1, keepdims=True) * self.axes
+
+    def radial(self, directions: np.ndarray) -> np.ndarray:
+        """Unit ``directions`` (V, 3) moved along themselves onto the ellipsoid: a reference
+        sphere's vertices laid on it, the same triangles."""
+        return directions / np.sqrt(((directions / self.axes) ** 2).sum(axis=1))[:, None]
+
+
+@pytest.fixture(scope="session")
+def ellipsoid() -> Ellipsoid:
+    """The ellipsoid of semi-axes 0.9, 0.6, 0.45."""
+    return Ellipsoid(np.array([0.9, 0.6, 0.45]))
+

@@ -23,21 +23,19 @@ from img_core.metrics import pm_distance, pm_distance_to_points, self_intersecti
 from img_core.reference import geodesic_icosphere, icosphere_reference
 from img_core.sampling import fibonacci_sphere
 
-AXES = np.array([0.9, 0.6, 0.45])
-
 
 @pytest.fixture(scope="module")
-def case():
+def case(ellipsoid):
     """1200 points on an ellipsoid; R2 = R0 on the ellipsoid plus a smooth 8 % bump."""
     rng = np.random.default_rng(0)
     ref = icosphere_reference(642)
     d = rng.normal(size=(1200, 3))
-    points = d / np.linalg.norm(d, axis=1, keepdims=True) * AXES
+    points = ellipsoid.points(d)
     u = ref.directions
-    on = u / np.sqrt(((u / AXES) ** 2).sum(axis=1))[:, None]
+    on = ellipsoid.radial(u)
     r2 = on * (1 + 0.08 * np.sin(3 * u[:, 0]) * np.cos(2 * u[:, 1]))[:, None]
     tv, tf = geodesic_icosphere(24)
-    return ref, points, r2, tv * AXES, tf
+    return ref, points, r2, tv * ellipsoid.axes, tf
 
 
 def test_chunks_bound_padded_rows_and_keep_every_item():
@@ -100,13 +98,12 @@ def test_paper_polynomial_targets_and_second_pass_still_run(case):
         FineConfig(surface_targets="plane")
 
 
-def test_fine_mapping_keeps_an_r2_it_cannot_improve(case):
+def test_fine_mapping_keeps_an_r2_it_cannot_improve(case, ellipsoid):
     """R2 exactly on the sampled ellipsoid: a few steps at a high learning rate only shake it,
     so R2 comes back unchanged; without the check the shaken mesh is returned. (The final
     projection is off: it would put the shaken vertices back on the surface.)"""
     ref, points, _, tv, tf = case
-    u = ref.directions
-    exact = u / np.sqrt(((u / AXES) ** 2).sum(axis=1))[:, None]
+    exact = ellipsoid.radial(ref.directions)
     cfg = FineConfig(epochs=3, epochs_second=0, lr=1e-2, max_strain=np.inf, untangle=False,
                      final_projection=False)
     kept = fine_mapping(points, ref, exact, cfg, generator=torch.Generator().manual_seed(2))
@@ -146,13 +143,13 @@ def test_drop_outliers_keeps_the_points_on_the_mesh(move_points):
     assert sum(tuple(p) in kept_set for p in noisy[moved]) < 0.3 * moved.sum()
 
 
-def _fine_on_moved(case, move_points, share: float, amplitude: float, seed: int):
+def _fine_on_moved(case, ellipsoid, move_points, share: float, amplitude: float, seed: int):
     """Fine mapping from an R2 already close to the surface (R0 on the ellipsoid plus a smooth
     1.5 % bump) on the case's points with ``share`` of them moved by up to ``amplitude``.
     Returns the result, the moved mask, and whether R3 is closer to the truth than R2."""
     ref, points, _, tv, tf = case
     u = ref.directions
-    on = u / np.sqrt(((u / AXES) ** 2).sum(axis=1))[:, None]
+    on = ellipsoid.radial(u)
     r2 = on * (1 + 0.015 * np.sin(3 * u[:, 0]) * np.cos(2 * u[:, 1]))[:, None]
     noisy, moved = move_points(points, np.random.default_rng(seed), share, amplitude)
     res = fine_mapping(noisy, ref, r2, FineConfig(epochs=30, max_rows_per_chunk=3000),
@@ -162,20 +159,21 @@ def _fine_on_moved(case, move_points, share: float, amplitude: float, seed: int)
     return res, moved, closer
 
 
-def test_a_noisy_cloud_is_refined_from_its_inliers(case, move_points):
+def test_a_noisy_cloud_is_refined_from_its_inliers(case, ellipsoid, move_points):
     """With R2 already close, the points far from it are dropped, the rest is clean enough for
     the quadric targets, and R3 gets closer to the true surface."""
-    res, moved, closer = _fine_on_moved(case, move_points, 0.4, 0.05, 5)
+    res, moved, closer = _fine_on_moved(case, ellipsoid, move_points, 0.4, 0.05, 5)
     assert not res.skipped and res.noise > FineConfig().max_noise
     assert 0.5 * moved.sum() < res.outliers < moved.sum() + 0.05 * len(case[1])
     assert closer
 
 
-def test_sparse_noise_that_reads_low_is_refined_without_its_isolated_points(case, move_points):
+def test_sparse_noise_that_reads_low_is_refined_without_its_isolated_points(
+        case, ellipsoid, move_points):
     """20 % of the points moved by up to 0.03 (half a point spacing): the median-based noise
     reading stays under max_noise, so every point would train; the moved ones that stand off
     R2 alone are left out instead, and R3 gets closer to the true surface."""
-    res, moved, closer = _fine_on_moved(case, move_points, 0.2, 0.03, 6)
+    res, moved, closer = _fine_on_moved(case, ellipsoid, move_points, 0.2, 0.03, 6)
     assert not res.skipped and res.noise < FineConfig().max_noise and res.outliers == 0
     assert 0.3 * moved.sum() < res.isolated <= 1.01 * moved.sum()
     assert closer
@@ -233,20 +231,20 @@ def test_bad_inputs_raise(case):
 
 
 @pytest.mark.slow
-def test_generate_with_fine_keeps_isomorphism_and_does_not_lose_accuracy():
+def test_generate_with_fine_keeps_isomorphism_and_does_not_lose_accuracy(ellipsoid):
     from img_core.api import generate
     from img_core.config import ImgConfig, scaled_epochs
     from img_core.metrics import is_isomorphic
 
     rng = np.random.default_rng(3)
     d = rng.normal(size=(700, 3))
-    points = 40.0 * d / np.linalg.norm(d, axis=1, keepdims=True) * AXES + 5.0
+    points = 40.0 * ellipsoid.points(d) + 5.0
     ref = icosphere_reference(642)
     cfg = scaled_epochs(ImgConfig(), 0.15)
     cfg = replace(cfg, fine=FineConfig())
     gen = generate(points, ref, ("global", "coarse", "fine"), cfg, seed=0, device="cpu")
     tv, tf = geodesic_icosphere(24)
-    tv = 40.0 * tv * AXES + 5.0
+    tv = 40.0 * tv * ellipsoid.axes + 5.0
     coarse, fine = gen.stage("coarse").vertices, gen.stage("fine").vertices
     assert fine.shape == coarse.shape
     assert is_isomorphic(gen.faces, ref.faces, len(fine), ref.n_vertices)

@@ -4,6 +4,7 @@ isolated outliers of sparse noise."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from img_core.inliers import (
     clean_share,
@@ -16,18 +17,18 @@ from img_core.inliers import (
 from img_core.metrics import point_to_mesh
 from img_core.reference import icosphere_reference
 
-AXES = np.array([0.9, 0.6, 0.45])
+
+@pytest.fixture
+def on_ellipsoid(ellipsoid):
+    """``on_ellipsoid(n, seed)``: n random points on the ellipsoid."""
+    return lambda n, seed: ellipsoid.points(np.random.default_rng(seed).normal(size=(n, 3)))
 
 
-def _ellipsoid(n: int, seed: int) -> np.ndarray:
-    d = np.random.default_rng(seed).normal(size=(n, 3))
-    return d / np.linalg.norm(d, axis=1, keepdims=True) * AXES
-
-
-def _mesh_on_ellipsoid():
+@pytest.fixture
+def mesh_on_ellipsoid(ellipsoid):
+    """The 2,562-vertex reference laid on the ellipsoid: (vertices, faces)."""
     ref = icosphere_reference(2562)
-    u = ref.directions
-    return u / np.sqrt(((u / AXES) ** 2).sum(axis=1))[:, None], ref.faces
+    return ellipsoid.radial(ref.directions), ref.faces
 
 
 def test_within_cuts_at_factor_robust_stds_of_the_median():
@@ -36,8 +37,9 @@ def test_within_cuts_at_factor_robust_stds_of_the_median():
     assert within(d, 10.0).all()
 
 
-def test_noise_reading_is_low_on_a_clean_surface_and_high_with_moved_points(move_points):
-    clean = _ellipsoid(2500, 0)
+def test_noise_reading_is_low_on_a_clean_surface_and_high_with_moved_points(
+        on_ellipsoid, move_points):
+    clean = on_ellipsoid(2500, 0)
     noisy, _ = move_points(clean, np.random.default_rng(1), 0.6, 0.05)
     assert noise_spacings(clean) < 0.05
     assert noise_spacings(noisy) > 0.4
@@ -45,9 +47,10 @@ def test_noise_reading_is_low_on_a_clean_surface_and_high_with_moved_points(move
     assert np.isclose(noise_spacings(10 * noisy), noise_spacings(noisy))
 
 
-def test_clean_share_keeps_the_unmoved_points_and_reads_within_max_noise(move_points):
-    vertices, faces = _mesh_on_ellipsoid()
-    noisy, moved = move_points(_ellipsoid(2500, 2), np.random.default_rng(3), 0.6, 0.05)
+def test_clean_share_keeps_the_unmoved_points_and_reads_within_max_noise(
+        mesh_on_ellipsoid, on_ellipsoid, move_points):
+    vertices, faces = mesh_on_ellipsoid
+    noisy, moved = move_points(on_ellipsoid(2500, 2), np.random.default_rng(3), 0.6, 0.05)
     share = clean_share(noisy, vertices, faces, 0.25, (2.0, 1.5, 1.0, 0.75, 0.5), "test")
     assert share is not None and share.noise <= 0.25
     kept = {tuple(p) for p in share.points}
@@ -58,17 +61,18 @@ def test_clean_share_keeps_the_unmoved_points_and_reads_within_max_noise(move_po
 
 
 def test_clean_share_is_none_when_no_factor_gets_clean_enough_or_too_few_points_stay(
-        move_points):
-    vertices, faces = _mesh_on_ellipsoid()
-    noisy, _ = move_points(_ellipsoid(2500, 4), np.random.default_rng(5), 0.6, 0.05)
+        mesh_on_ellipsoid, on_ellipsoid, move_points):
+    vertices, faces = mesh_on_ellipsoid
+    noisy, _ = move_points(on_ellipsoid(2500, 4), np.random.default_rng(5), 0.6, 0.05)
     assert clean_share(noisy, vertices, faces, 0.0, (2.0,), "test") is None
     assert clean_share(noisy, vertices, faces, 0.25, (2.0,), "test", min_points=3000) is None
     assert clean_share(noisy, vertices, faces, 0.25, (), "test") is None
 
 
-def test_signed_offsets_are_positive_outside_a_closed_mesh_and_negative_inside():
-    vertices, faces = _mesh_on_ellipsoid()
-    on = _ellipsoid(200, 6)
+def test_signed_offsets_are_positive_outside_a_closed_mesh_and_negative_inside(
+        mesh_on_ellipsoid, on_ellipsoid):
+    vertices, faces = mesh_on_ellipsoid
+    on = on_ellipsoid(200, 6)
     out = signed_offsets(1.05 * on, vertices, faces)
     inside = signed_offsets(0.95 * on, vertices, faces)
     assert (out > 0).all() and (inside < 0).all()
@@ -80,9 +84,10 @@ def test_signed_offsets_are_positive_outside_a_closed_mesh_and_negative_inside()
     assert 0.01 < np.median(out) < 0.05
 
 
-def test_isolated_outliers_finds_the_points_moved_off_a_surface_the_rest_lie_on(move_points):
-    vertices, faces = _mesh_on_ellipsoid()
-    clean = _ellipsoid(2500, 7)
+def test_isolated_outliers_finds_the_points_moved_off_a_surface_the_rest_lie_on(
+        mesh_on_ellipsoid, on_ellipsoid, move_points):
+    vertices, faces = mesh_on_ellipsoid
+    clean = on_ellipsoid(2500, 7)
     noisy, moved = move_points(clean, np.random.default_rng(8), 0.2, 0.05)
     flagged = isolated_outliers(noisy, vertices, faces, 4.0)
     far = moved & (np.abs(signed_offsets(noisy, vertices, faces)) > 0.01)
@@ -92,21 +97,23 @@ def test_isolated_outliers_finds_the_points_moved_off_a_surface_the_rest_lie_on(
     assert isolated_outliers(clean, vertices, faces, 4.0).mean() < 0.005
 
 
-def test_isolated_outliers_leaves_a_region_the_mesh_misses_as_a_whole():
+def test_isolated_outliers_leaves_a_region_the_mesh_misses_as_a_whole(
+        mesh_on_ellipsoid, on_ellipsoid):
     """A mesh 3 % too small over a whole cap: every point there stands off it, together."""
-    vertices, faces = _mesh_on_ellipsoid()
+    vertices, faces = mesh_on_ellipsoid
     cap = vertices[:, 0] > 0.5
     shrunk = vertices.copy()
     shrunk[cap] *= 0.97
-    flagged = isolated_outliers(_ellipsoid(2500, 9), shrunk, faces, 4.0)
+    flagged = isolated_outliers(on_ellipsoid(2500, 9), shrunk, faces, 4.0)
     assert flagged.mean() < 0.02  # under FineConfig.isolated_share: no points left out
-    assert not isolated_outliers(_ellipsoid(2500, 9), shrunk, faces, np.inf).any()
+    assert not isolated_outliers(on_ellipsoid(2500, 9), shrunk, faces, np.inf).any()
 
 
-def test_later_rounds_find_the_moved_points_the_first_round_missed(move_points):
+def test_later_rounds_find_the_moved_points_the_first_round_missed(
+        mesh_on_ellipsoid, on_ellipsoid, move_points):
     """40 % of the points moved: the least moved hide among each other in the first round."""
-    vertices, faces = _mesh_on_ellipsoid()
-    clean = _ellipsoid(2500, 7)
+    vertices, faces = mesh_on_ellipsoid
+    clean = on_ellipsoid(2500, 7)
     noisy, moved = move_points(clean, np.random.default_rng(10), 0.4, 0.05)
     once = isolated_rounds(noisy, vertices, faces, 4.0, 0.02, 1, 100)
     np.testing.assert_array_equal(once, isolated_outliers(noisy, vertices, faces, 4.0))
