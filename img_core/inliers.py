@@ -121,7 +121,11 @@ def isolated_outliers(points: np.ndarray, vertices: np.ndarray, faces: np.ndarra
     p = np.asarray(points, np.float64)
     if len(p) < 2 or not np.isfinite(factor):
         return np.zeros(len(p), bool)
-    offsets = signed_offsets(p, vertices, faces)
+    return _stand_off(p, signed_offsets(p, vertices, faces), factor, k)
+
+
+def _stand_off(p: np.ndarray, offsets: np.ndarray, factor: float, k: int) -> np.ndarray:
+    """:func:`isolated_outliers` of points ``p: (N, 3)``, N >= 2, from their signed offsets."""
     _, nn = cKDTree(p).query(p, k=min(k, len(p)))
     around = offsets[nn]
     centre = np.median(around, axis=1)
@@ -132,9 +136,11 @@ def isolated_outliers(points: np.ndarray, vertices: np.ndarray, faces: np.ndarra
 
 
 def isolated_rounds(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
-                    factor: float, share: float, rounds: int, min_kept: int) -> np.ndarray:
+                    factor: float, share: float, rounds: int, min_kept: int,
+                    k: int = 16) -> np.ndarray:
     """(N,) bool: the points of ``points: (N, 3)`` that up to ``rounds`` rounds of
-    :func:`isolated_outliers` leave out, each round on the points the last one kept.
+    :func:`isolated_outliers` (``k`` neighbours) leave out, each round on the points the last
+    one kept.
 
     A round counts only when it flags at least ``share`` of the points it sees and leaves at
     least ``min_kept``; the first that does not ends the search (a clean cloud's few flagged
@@ -145,13 +151,17 @@ def isolated_rounds(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
     """
     p = np.asarray(points, np.float64)
     left_out = np.zeros(len(p), bool)
+    if len(p) < 2 or not np.isfinite(factor):
+        return left_out
+    offsets = signed_offsets(p, vertices, faces)  # a point's offset is the same every round
     kept = np.arange(len(p))
     for _ in range(rounds):
-        drop = isolated_outliers(p[kept], vertices, faces, factor)
+        if len(kept) < 2:
+            break
+        drop = _stand_off(p[kept], offsets[kept], factor, k)
         n = int(drop.sum())
         if n == 0 or n < share * len(kept) or len(kept) - n < min_kept:
             break
         left_out[kept[drop]] = True
         kept = kept[~drop]
     return left_out
-

@@ -63,4 +63,3 @@ class Ellipsoid:
 def ellipsoid() -> Ellipsoid:
     """The ellipsoid of semi-axes 0.9, 0.6, 0.45."""
     return Ellipsoid(np.array([0.9, 0.6, 0.45]))
-
