@@ -154,6 +154,15 @@ class FineConfig:
     mm 0.216 -> 0.209 (213 -> 295), 20 % / 1 mm 0.163 -> 0.160, 20 % / 3 mm 0.179 -> 0.180, Max
     Planck 20 % / 3 mm 0.144 -> 0.139; the other noisy cells stop after one round (see
     docs/benchmark.md)."""
+    isolated_max_density: float = 2.0
+    """The isolated-outlier test runs only when R2 has at most this many vertices per cloud
+    point (inf: always). It was calibrated at 2,562 vertices for 2,500 points; on a denser R2,
+    which follows the points far more closely, the cloud's robust std of the differences
+    shrinks, and clean detail stands out like noise: at 36,002 vertices the clean benchmark
+    shapes flagged 114-133 points (4.6-5.3 %, over ``isolated_share``), and leaving them out
+    cost fine mapping dearly (seed 0, from the saved coarse meshes, fine PM in mm with the test
+    -> without: Max Planck 0.0788 -> 0.0622 (coarse 0.0732), rabbit 0.1191 -> 0.1034, box
+    0.1275 -> 0.1250)."""
     isolated_share: float = 0.02
     """The isolated outliers are left out only when they are at least this share of the cloud:
     a clean cloud's few flagged points are where R2 bends sharply, not noise (dropping the 95
@@ -232,6 +241,9 @@ class FineConfig:
         if not self.final_bandwidth_scale > 0:
             raise InputError("fine final_bandwidth_scale must be positive, "
                              f"got {self.final_bandwidth_scale}")
+        if not self.isolated_max_density > 0:
+            raise InputError("fine isolated_max_density must be positive, "
+                             f"got {self.isolated_max_density}")
         if self.isolated_rounds < 1:
             raise InputError(f"fine isolated_rounds must be >= 1, got {self.isolated_rounds}")
         if not self.final_crease > 0:

@@ -308,7 +308,7 @@ def fine_mapping(
                                "train": 0.0, "fuse": 0.0}, r2.copy(), 0, 0, True, noise, True)
         n_outliers = len(p) - len(share.points)
         p, spacing = share.points, share.spacing
-    else:
+    elif len(r2) <= cfg.isolated_max_density * len(p):
         p, spacing, gate_noise, n_isolated = _drop_isolated(p, r2, reference.faces, cfg, spacing,
                                                             noise)
     tau = default_tau_e(p, cfg, spacing)

@@ -179,6 +179,23 @@ def test_sparse_noise_that_reads_low_is_refined_without_its_isolated_points(
     assert closer
 
 
+def test_the_isolated_test_is_off_on_meshes_much_denser_than_the_cloud(case, move_points):
+    """The same sparse noise, but with ``isolated_max_density`` under the case's vertices per
+    point (as a 36,002-vertex R2 for 2,500 points is against the default): no point is left
+    out, where the default leaves out many of the moved ones."""
+    ref, points, r2, _, _ = case
+    noisy, moved = move_points(points, np.random.default_rng(6), 0.2, 0.03)
+    density = len(ref.vertices) / len(noisy)
+    cfg = FineConfig(epochs=2, epochs_second=0)
+    assert density < cfg.isolated_max_density
+    usual = fine_mapping(noisy, ref, r2, cfg)
+    assert usual.isolated > 0.2 * moved.sum()
+    res = fine_mapping(noisy, ref, r2, replace(cfg, isolated_max_density=0.5 * density))
+    assert res.isolated == 0 and not res.skipped
+    with pytest.raises(InputError, match="isolated_max_density"):
+        FineConfig(isolated_max_density=0.0)
+
+
 def test_the_two_sided_cloud_distance_does_not_reward_vertices_off_the_surface():
     """A coarse sphere whose vertices stand 0.1 % or 0.3 % outside the sampled sphere has its
     chords closer to the points than the interpolating one: the points' side alone prefers it.
