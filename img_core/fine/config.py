@@ -82,6 +82,19 @@ class FineConfig:
     0.162, 0.150; ungated: 0.218 / 0.120 / 0.204, 0.136 / 0.203. The iPhone scan at 2,562: 1.532
     at 1, 1.523 at 5; at 36,002 (R2 1.530, no projection 1.551): 1.543 at 1, 1.534 at 3, 1.668
     at 5 (its truth -> mesh half rose from 1.70 to 2.03 mm)."""
+    final_stderr: float = 0.0
+    """The final projection's move of a vertex is also shrunk by this many standard errors of
+    its quadric's height at the vertex (``surface.significant_share``; 0: off): where the
+    quadric's few nearest points scatter (sparse noise, which reads low), a move no larger
+    than the fit's own uncertainty follows the noise, not the surface. Off by default: it helps
+    the sparse-noise cells and costs the clean curved shapes and the real scan. Fine alone from
+    the saved coarse meshes (seed 0), PM in mm at 0 -> 2 -> 3, 2,562 vertices: box 60 % / 1 mm
+    0.278 -> 0.259 -> 0.256 (coarse 0.249), 40 % / 1 mm 0.209 -> 0.203 -> 0.202 (0.201), 20 %
+    / 3 mm 0.180 -> 0.178 -> 0.177, Max Planck 40 % / 1 mm 0.183 -> 0.178 -> 0.176 (0.170),
+    rabbit 20 % / 1 mm 0.200 -> 0.199 -> 0.199; clean box 0.135 at all three, clean rabbit
+    0.1563 -> 0.1573 -> 0.1583, clean Max Planck 0.0984 -> 0.0997 -> 0.1004, the iPhone scan
+    1.2489 -> 1.2505 (at 2); 36,002 vertices (with the isolated test, at 2): rabbit 0.1191 ->
+    0.1202, box 0.1275 -> 0.1267, Max Planck 0.0788 -> 0.0776."""
     final_bandwidth_scale: float = 1.0
     """The final projection's quadrics use ``surface_bandwidth`` times this (the vertex targets
     keep ``surface_bandwidth``): wider quadrics average more points, so a few moved points pull
@@ -246,6 +259,8 @@ class FineConfig:
                              f"got {self.isolated_max_density}")
         if self.isolated_rounds < 1:
             raise InputError(f"fine isolated_rounds must be >= 1, got {self.isolated_rounds}")
+        if not self.final_stderr >= 0:
+            raise InputError(f"fine final_stderr must be >= 0, got {self.final_stderr}")
         if not self.final_crease > 0:
             raise InputError(f"fine final_crease must be positive, got {self.final_crease}")
         if not self.residual_gain > 0:

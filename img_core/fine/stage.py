@@ -47,7 +47,12 @@ from img_core.fine.config import FineConfig
 from img_core.fine.fusion import fuse_top_k
 from img_core.fine.local_meshes import LocalMeshes, build_local_meshes, local_faces
 from img_core.fine.safeguard import limit_strain, untangle
-from img_core.fine.surface import fit_surface, project_to_local_quadrics, sample_surface
+from img_core.fine.surface import (
+    fit_surface,
+    project_to_local_quadrics,
+    sample_surface,
+    significant_share,
+)
 from img_core.inliers import MIN_INLIERS, clean_share, isolated_rounds, noise_spacings
 from img_core.metrics import pm_distance_to_points
 from img_core.mlp import BatchedMLP, FixedTargets, pad_sets, train_fixed
@@ -178,18 +183,19 @@ def _prepare(points: np.ndarray, lm: LocalMeshes, r2: np.ndarray, faces: np.ndar
 
 
 def quadric_targets(points: np.ndarray, queries: np.ndarray, cfg: FineConfig,
-                    residuals: bool = False, final: bool = False):
+                    residuals: bool = False, final: bool = False, stderr: bool = False):
     """``queries`` projected onto their weighted local quadrics with ``cfg``'s settings: the
     vertex targets use ``surface_robust`` and ``surface_tukey``; the final projection
     (``final``) uses ``final_robust``, ``final_tukey`` and the bandwidth scaled by
-    ``final_bandwidth_scale``."""
+    ``final_bandwidth_scale``. ``residuals`` and ``stderr``: see
+    :func:`project_to_local_quadrics`."""
     h = cfg.surface_bandwidth
     bandwidth_scale = cfg.final_bandwidth_scale if final else 1.0
     robust = cfg.final_robust if final else cfg.surface_robust
     tukey = cfg.final_tukey if final else cfg.surface_tukey
     return project_to_local_quadrics(points, queries, cfg.surface_k, robust=robust,
                                      bandwidth=None if h is None else h * bandwidth_scale,
-                                     residuals=residuals, tukey=tukey)
+                                     residuals=residuals, tukey=tukey, stderr=stderr)
 
 
 def _match_grouped(xs: list[np.ndarray], ys: list[np.ndarray],
@@ -375,8 +381,11 @@ def fine_mapping(
     if (cfg.final_projection and cfg.surface_targets == "local"
             and gate_noise <= cfg.final_max_noise):
         r3 = limit_strain(r2, r3, reference.faces, cfg.max_strain)
-        onto, resid = quadric_targets(p, r3, cfg, residuals=True, final=True)
+        onto, resid, *se = quadric_targets(p, r3, cfg, residuals=True, final=True,
+                                           stderr=cfg.final_stderr > 0)
         share = np.clip(1.0 - resid / max(cfg.final_crease * spacing, 1e-300), 0.0, 1.0)
+        if se:
+            share *= significant_share(onto - r3, se[0], cfg.final_stderr)
         r3 = r3 + share[:, None] * (onto - r3)
     r3 = limit_strain(r2, r3, reference.faces, cfg.max_strain)
     reverted = 0

@@ -149,8 +149,8 @@ def sample_surface(fit: SurfaceFit, points: np.ndarray, n: int,
 def project_to_local_quadrics(points: np.ndarray, queries: np.ndarray, k: int = 12,
                               order: int = 2, robust: int = 0,
                               bandwidth: float | None = None,
-                              residuals: bool = False, tukey: float = 4.685
-                              ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+                              residuals: bool = False, tukey: float = 4.685,
+                              stderr: bool = False) -> np.ndarray | tuple[np.ndarray, ...]:
     """``queries: (n, 3)`` moved onto height surfaces fitted to their k nearest ``points``.
 
     Per query: the k nearest points' principal frame (height along the least-variance axis), a
@@ -164,14 +164,17 @@ def project_to_local_quadrics(points: np.ndarray, queries: np.ndarray, k: int = 
     pulling the surface. All queries are solved together (batched normal equations), so this is
     fast for tens of thousands of queries. Returns (n, 3) world; with ``residuals``, also (n,) the
     largest height residual of each fit over its k points (a crease or a corner in the
-    neighbourhood, which no quadric follows, shows up there).
+    neighbourhood, which no quadric follows, shows up there); with ``stderr``, also (n,) the
+    standard error of the fitted height at the query (see :func:`_height_stderr`), after the
+    residuals when both are asked for.
     """
     p = np.asarray(points, np.float64)
     q = np.asarray(queries, np.float64)
     k = min(k, len(p))
     order = order_for(k, order)
     if order == 0:
-        return (q.copy(), np.zeros(len(q))) if residuals else q.copy()
+        extra = [np.zeros(len(q))] * (int(residuals) + int(stderr))
+        return (q.copy(), *extra) if extra else q.copy()
     from scipy.spatial import cKDTree
 
     dist, nn = cKDTree(p).query(q, k=k)
@@ -200,13 +203,47 @@ def project_to_local_quadrics(points: np.ndarray, queries: np.ndarray, k: int = 
             r = local[..., 2] - np.einsum("nkc,nc->nk", a, coeffs)
             s = tukey * 1.4826 * np.median(np.abs(r), axis=1, keepdims=True) + 1e-12
             w = w0 * np.clip(1.0 - (r / s) ** 2, 0.0, None) ** 2
-    h = np.einsum("nc,nc->n", design_matrix(ql[:, :2] / scale[:, None], order), coeffs)
-    ql[:, 2] = h
+    aq = design_matrix(ql[:, :2] / scale[:, None], order)
+    ql[:, 2] = np.einsum("nc,nc->n", aq, coeffs)
     out = origin + np.einsum("ni,nij->nj", ql, vt)
-    if not residuals:
+    if not (residuals or stderr):
         return out
-    r = np.abs(local[..., 2] - np.einsum("nkc,nc->nk", a, coeffs))
-    return out, r.max(axis=1)
+    r = local[..., 2] - np.einsum("nkc,nc->nk", a, coeffs)
+    extra = [np.abs(r).max(axis=1)] if residuals else []
+    if stderr:
+        extra.append(_height_stderr(a, w, ata, aq, r))
+    return (out, *extra)
+
+
+def _height_stderr(a: np.ndarray, w: np.ndarray, ata: np.ndarray, aq: np.ndarray,
+                   r: np.ndarray) -> np.ndarray:
+    """Standard error of weighted least-squares heights at the queries: (n,).
+
+    ``a: (n, k, c)`` the fits' monomials, ``w: (n, k)`` their final weights, ``ata: (n, c, c)``
+    = A^T W A as solved, ``aq: (n, c)`` the queries' monomials, ``r: (n, k)`` the residuals.
+    The fitted height is sum_k l_k w_k z_k with l_k = a_k^T (A^T W A)^-1 a_q, so with
+    independent height noise of variance s^2 its variance is s^2 sum_k (w_k l_k)^2 (the sandwich
+    form: the Gaussian and Tukey weights are not inverse variances). s^2 is the weighted mean
+    squared residual, corrected for the c coefficients fitted to the k points. Both parts are
+    unchanged when all weights are scaled.
+    """
+    k, c = a.shape[1], a.shape[2]
+    s2 = np.einsum("nk,nk->n", w, r * r) / (w.sum(axis=1) + 1e-300) * k / max(k - c, 1)
+    lev = np.einsum("nkc,nc->nk", a, np.linalg.solve(ata, aq[..., None])[..., 0])
+    return np.sqrt(s2 * np.einsum("nk,nk->n", w * lev, w * lev))
+
+
+def significant_share(moves: np.ndarray, stderr: np.ndarray, c: float) -> np.ndarray:
+    """Share of each move ``moves: (n, 3)`` to keep: max(0, 1 - c x ``stderr`` / |move|), (n,).
+
+    A soft threshold: a move within c standard errors of its target's height is shrunk towards
+    zero by c standard errors, one far beyond them is kept nearly whole. c = 0 keeps all."""
+    if c < 0:
+        raise InputError(f"significance factor must be >= 0, got {c}")
+    if c == 0:
+        return np.ones(len(moves))
+    length = np.linalg.norm(np.asarray(moves, np.float64), axis=1)
+    return np.clip(1.0 - c * np.asarray(stderr, np.float64) / np.maximum(length, 1e-300), 0.0, 1.0)
 
 
 def surface_noise(points: np.ndarray, k: int = 16) -> float:

@@ -20,6 +20,7 @@ from img_core.fine.surface import (
     order_for,
     project_to_local_quadrics,
     sample_surface,
+    significant_share,
     surface_noise,
 )
 
@@ -206,3 +207,60 @@ def test_tighter_tukey_weights_reject_sparse_outliers():
     tight = project_to_local_quadrics(cloud, queries, 12, robust=5, bandwidth=0.7, tukey=2.0)
     assert np.abs(tight[:, 2]).mean() < 0.8 * np.abs(usual[:, 2]).mean()
     assert np.abs(tight[:, 2]).mean() < 0.15 * spacing
+
+
+def test_quadric_height_stderr_matches_the_scatter_over_noise_draws():
+    """The standard error the fit reports is the spread of the fitted height over fresh noise:
+    one plane layout, 200 draws of Gaussian height noise, Gaussian-weighted quadrics."""
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(-1, 1, (1500, 2))
+    queries = np.column_stack([rng.uniform(-0.8, 0.8, (150, 2)), np.zeros(150)])
+    sigma = 0.3 * point_spacing(np.column_stack([xy, np.zeros(1500)]))
+    heights, errors = [], []
+    for _ in range(200):
+        cloud = np.column_stack([xy, rng.normal(0, sigma, 1500)])
+        out, se = project_to_local_quadrics(cloud, queries, 12, bandwidth=0.7, stderr=True)
+        heights.append(out[:, 2])
+        errors.append(se)
+    scatter = np.std(heights, axis=0)
+    predicted = np.mean(errors, axis=0)
+    assert 0.75 < np.median(predicted / scatter) < 1.33
+    assert np.corrcoef(predicted, scatter)[0, 1] > 0.5
+    exact = np.column_stack([xy, 0.3 * xy[:, 0] - 0.2 * xy[:, 1]])  # any frame fits it
+    _, resid, se = project_to_local_quadrics(exact, queries, 12, bandwidth=0.7, residuals=True,
+                                             stderr=True)
+    assert se.max() < 1e-9 and resid.max() < 1e-9
+
+
+def test_significant_share_shrinks_moves_by_their_standard_errors():
+    moves = np.array([[3.0, 0, 0], [0, 0.5, 0], [0, 0, 0], [1.0, 1.0, 0]])
+    se = np.array([1.0, 1.0, 1.0, 0.0])
+    assert np.allclose(significant_share(moves, se, 1.0), [2 / 3, 0, 0, 1])
+    assert np.allclose(significant_share(moves, se, 0.0), 1)
+    with pytest.raises(InputError, match="significance"):
+        significant_share(moves, se, -1.0)
+
+
+def test_shrunk_moves_follow_sparse_noise_less():
+    """A plane with 60 % of its points moved by N(0, 1 spacing) (the paper's 60 % cells): queries
+    on the plane projected onto their tight-Tukey quadrics move off it; shrunk by two standard
+    errors they end closer to it, and on a clean sphere the shrink leaves them within 1e-3."""
+    rng = np.random.default_rng(4)
+    xy = rng.uniform(-1, 1, (2500, 2))
+    cloud = np.column_stack([xy, np.zeros(2500)])
+    spacing = point_spacing(cloud)
+    moved = rng.random(2500) < 0.6
+    cloud[moved, 2] += rng.normal(0, spacing, moved.sum())
+    queries = np.column_stack([rng.uniform(-0.9, 0.9, (400, 2)), np.zeros(400)])
+    onto, se = project_to_local_quadrics(cloud, queries, 12, robust=5, bandwidth=0.7, tukey=2.0,
+                                         stderr=True)
+    shrunk = queries + significant_share(onto - queries, se, 2.0)[:, None] * (onto - queries)
+    assert np.abs(shrunk[:, 2]).mean() < 0.8 * np.abs(onto[:, 2]).mean()
+    d = rng.normal(size=(4000, 3))
+    sphere = d / np.linalg.norm(d, axis=1, keepdims=True)
+    u = rng.normal(size=(300, 3))
+    off = 1.03 * u / np.linalg.norm(u, axis=1, keepdims=True)
+    onto, se = project_to_local_quadrics(sphere, off, 12, robust=5, bandwidth=0.7, tukey=2.0,
+                                         stderr=True)
+    shrunk = off + significant_share(onto - off, se, 2.0)[:, None] * (onto - off)
+    assert np.abs(np.linalg.norm(shrunk, axis=1) - 1).mean() < 1e-3

@@ -231,6 +231,14 @@ def test_final_projection_moves_untrained_r3_onto_the_cloud(case):
     usual = fine_mapping(points, ref, r2, replace(cfg, final_tukey=4.685, final_robust=2))
     assert not np.allclose(usual.vertices, on.vertices)
     assert pm_distance(usual.vertices, ref.faces, tv, tf).value < 0.3 * before
+    # The standard-error shrink at 2 keeps the clean ellipsoid's moves (they are far beyond
+    # its fits' uncertainty); at 1e6 standard errors no move is significant: R3 stays R2.
+    shrunk = fine_mapping(points, ref, r2, replace(cfg, final_stderr=2.0))
+    assert pm_distance(shrunk.vertices, ref.faces, tv, tf).value < 0.3 * before
+    none = fine_mapping(points, ref, r2, replace(cfg, final_stderr=1e6))
+    assert none.kept_r2 and np.array_equal(none.vertices, r2)
+    with pytest.raises(InputError, match="final_stderr"):
+        FineConfig(final_stderr=-1.0)
     with pytest.raises(InputError, match="final_bandwidth_scale"):
         FineConfig(final_bandwidth_scale=0.0)
     with pytest.raises(InputError, match="final_tukey"):
