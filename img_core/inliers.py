@@ -104,7 +104,7 @@ def signed_offsets(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) 
 
 
 def isolated_outliers(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
-                      factor: float, k: int = 16) -> np.ndarray:
+                      factor: float, k: int = 16, floor: float = 0.0) -> np.ndarray:
     """(N,) bool: the points of ``points: (N, 3)`` that stand off a mesh fitted to them by far
     more than their neighbours do.
 
@@ -116,28 +116,30 @@ def isolated_outliers(points: np.ndarray, vertices: np.ndarray, faces: np.ndarra
     robust std of the offsets (floored at a quarter of the former, since on an exact plane the
     unmoved neighbours' spread is 0). Against the coarse meshes of the benchmark (seed 0) at
     factor 4: 22-26 of the 2,500 points of each clean shape, 353 of the box with noise 20 % / 3
-    mm (343 of them moved), 169 of Max Planck with 20 % / 1 mm (158 moved).
+    mm (343 of them moved), 169 of Max Planck with 20 % / 1 mm (158 moved). ``floor``: the
+    least the cloud's robust std may be, in the points' units (0: none).
     """
     p = np.asarray(points, np.float64)
     if len(p) < 2 or not np.isfinite(factor):
         return np.zeros(len(p), bool)
-    return _stand_off(p, signed_offsets(p, vertices, faces), factor, k)
+    return _stand_off(p, signed_offsets(p, vertices, faces), factor, k, floor)
 
 
-def _stand_off(p: np.ndarray, offsets: np.ndarray, factor: float, k: int) -> np.ndarray:
+def _stand_off(p: np.ndarray, offsets: np.ndarray, factor: float, k: int,
+               floor: float = 0.0) -> np.ndarray:
     """:func:`isolated_outliers` of points ``p: (N, 3)``, N >= 2, from their signed offsets."""
     _, nn = cKDTree(p).query(p, k=min(k, len(p)))
     around = offsets[nn]
     centre = np.median(around, axis=1)
     diff = np.abs(offsets - centre)
-    scale = max(1.4826 * float(np.median(diff)), 1e-12 * float(np.ptp(p, axis=0).max()))
+    scale = max(1.4826 * float(np.median(diff)), 1e-12 * float(np.ptp(p, axis=0).max()), floor)
     spread = 1.4826 * np.median(np.abs(around - centre[:, None]), axis=1)
     return (diff > factor * scale) & (diff > factor * np.maximum(spread, 0.25 * scale))
 
 
 def isolated_rounds(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
                     factor: float, share: float, rounds: int, min_kept: int,
-                    k: int = 16) -> np.ndarray:
+                    k: int = 16, floor: float = 0.0) -> np.ndarray:
     """(N,) bool: the points of ``points: (N, 3)`` that up to ``rounds`` rounds of
     :func:`isolated_outliers` (``k`` neighbours) leave out, each round on the points the last
     one kept.
@@ -158,7 +160,7 @@ def isolated_rounds(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
     for _ in range(rounds):
         if len(kept) < 2:
             break
-        drop = _stand_off(p[kept], offsets[kept], factor, k)
+        drop = _stand_off(p[kept], offsets[kept], factor, k, floor)
         n = int(drop.sum())
         if n == 0 or n < share * len(kept) or len(kept) - n < min_kept:
             break

@@ -168,14 +168,23 @@ class FineConfig:
     Planck 20 % / 3 mm 0.144 -> 0.139; the other noisy cells stop after one round (see
     docs/benchmark.md)."""
     isolated_max_density: float = 2.0
-    """The isolated-outlier test runs only when R2 has at most this many vertices per cloud
-    point (inf: always). It was calibrated at 2,562 vertices for 2,500 points; on a denser R2,
-    which follows the points far more closely, the cloud's robust std of the differences
-    shrinks, and clean detail stands out like noise: at 36,002 vertices the clean benchmark
-    shapes flagged 114-133 points (4.6-5.3 %, over ``isolated_share``), and leaving them out
-    cost fine mapping dearly (seed 0, from the saved coarse meshes, fine PM in mm with the test
-    -> without: Max Planck 0.0788 -> 0.0622 (coarse 0.0732), rabbit 0.1191 -> 0.1034, box
-    0.1275 -> 0.1250)."""
+    """On an R2 with more than this many vertices per cloud point the isolated-outlier test
+    floors the cloud's robust std at ``isolated_dense_floor`` point spacings. It was calibrated
+    at 2,562 vertices for 2,500 points; a denser R2 follows the points far more closely, the
+    robust std shrinks (Max Planck 0.033 -> 0.0074 spacings at 36,002 vertices), and clean
+    detail stands out like noise: unfloored, the clean benchmark shapes flagged 114-133 points
+    at 36,002 vertices (4.6-5.3 %, over ``isolated_share``), and leaving them out cost fine
+    mapping dearly (seed 0, from the saved coarse meshes, fine PM in mm unfloored -> not run:
+    Max Planck 0.0788 -> 0.0622 (coarse 0.0732), rabbit 0.1191 -> 0.1034, box 0.1275 ->
+    0.1250)."""
+    isolated_dense_floor: float = 0.04
+    """See ``isolated_max_density``. At 36,002 vertices, first-round flags unfloored / at 0.02 /
+    0.04 / 0.06 spacings: clean Max Planck 133 / 54 / 22 / 16, rabbit 123 / 110 / 41 / 19, box
+    114 / 1 / 0 / 0 (so at 0.04 all stay under ``isolated_share``), the box with 20 % of its
+    points moved by 3 mm 415 / 327 / 246 / 189. Fine PM in mm at 36,002 vertices (seed 0,
+    from the saved coarse meshes), test off / floored at 0.04 / unfloored: box 20 % / 3 mm
+    0.270 / 0.196 / 0.188 (coarse 0.215), Max Planck 20 % / 1 mm 0.121 / 0.110 / 0.105 (coarse
+    0.117); the clean shapes as with the test off."""
     isolated_share: float = 0.02
     """The isolated outliers are left out only when they are at least this share of the cloud:
     a clean cloud's few flagged points are where R2 bends sharply, not noise (dropping the 95
@@ -254,6 +263,9 @@ class FineConfig:
         if not self.final_bandwidth_scale > 0:
             raise InputError("fine final_bandwidth_scale must be positive, "
                              f"got {self.final_bandwidth_scale}")
+        if not self.isolated_dense_floor >= 0:
+            raise InputError("fine isolated_dense_floor must be >= 0, "
+                             f"got {self.isolated_dense_floor}")
         if not self.isolated_max_density > 0:
             raise InputError("fine isolated_max_density must be positive, "
                              f"got {self.isolated_max_density}")

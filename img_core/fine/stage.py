@@ -314,7 +314,7 @@ def fine_mapping(
                                "train": 0.0, "fuse": 0.0}, r2.copy(), 0, 0, True, noise, True)
         n_outliers = len(p) - len(share.points)
         p, spacing = share.points, share.spacing
-    elif len(r2) <= cfg.isolated_max_density * len(p):
+    else:
         p, spacing, gate_noise, n_isolated = _drop_isolated(p, r2, reference.faces, cfg, spacing,
                                                             noise)
     tau = default_tau_e(p, cfg, spacing)
@@ -409,9 +409,13 @@ def fine_mapping(
 def _drop_isolated(points: np.ndarray, r2: np.ndarray, faces: np.ndarray, cfg: FineConfig,
                    spacing: float, noise: float) -> tuple[np.ndarray, float, float, int]:
     """The cloud without its isolated outliers (``FineConfig.isolated_factor``, up to
-    ``isolated_rounds`` rounds): (points, spacing, noise, points left out)."""
+    ``isolated_rounds`` rounds; on an R2 denser than ``isolated_max_density``, with the
+    cloud's robust std floored at ``isolated_dense_floor`` spacings): (points, spacing, noise,
+    points left out)."""
+    dense = len(r2) > cfg.isolated_max_density * len(points)
     drop = isolated_rounds(points, r2, faces, cfg.isolated_factor, cfg.isolated_share,
-                           cfg.isolated_rounds, max(cfg.min_points, MIN_INLIERS))
+                           cfg.isolated_rounds, max(cfg.min_points, MIN_INLIERS),
+                           floor=cfg.isolated_dense_floor * spacing if dense else 0.0)
     n = int(drop.sum())
     if n == 0:
         return points, spacing, noise, 0

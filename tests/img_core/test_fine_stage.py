@@ -179,10 +179,11 @@ def test_sparse_noise_that_reads_low_is_refined_without_its_isolated_points(
     assert closer
 
 
-def test_the_isolated_test_is_off_on_meshes_much_denser_than_the_cloud(case, move_points):
+def test_the_isolated_test_is_floored_on_meshes_much_denser_than_the_cloud(case, move_points):
     """The same sparse noise, but with ``isolated_max_density`` under the case's vertices per
-    point (as a 36,002-vertex R2 for 2,500 points is against the default): no point is left
-    out, where the default leaves out many of the moved ones."""
+    point (as a 36,002-vertex R2 for 2,500 points is against the default): the cloud's robust
+    std is floored at ``isolated_dense_floor`` spacings, so a floor far above the moves leaves
+    nothing out, and a zero floor leaves out what the usual test does."""
     ref, points, r2, _, _ = case
     noisy, moved = move_points(points, np.random.default_rng(6), 0.2, 0.03)
     density = len(ref.vertices) / len(noisy)
@@ -190,10 +191,14 @@ def test_the_isolated_test_is_off_on_meshes_much_denser_than_the_cloud(case, mov
     assert density < cfg.isolated_max_density
     usual = fine_mapping(noisy, ref, r2, cfg)
     assert usual.isolated > 0.2 * moved.sum()
-    res = fine_mapping(noisy, ref, r2, replace(cfg, isolated_max_density=0.5 * density))
-    assert res.isolated == 0 and not res.skipped
-    with pytest.raises(InputError, match="isolated_max_density"):
-        FineConfig(isolated_max_density=0.0)
+    dense = replace(cfg, isolated_max_density=0.5 * density)
+    high = fine_mapping(noisy, ref, r2, replace(dense, isolated_dense_floor=10.0))
+    assert high.isolated == 0 and not high.skipped
+    zero = fine_mapping(noisy, ref, r2, replace(dense, isolated_dense_floor=0.0))
+    assert zero.isolated == usual.isolated
+    for bad in ({"isolated_max_density": 0.0}, {"isolated_dense_floor": -1.0}):
+        with pytest.raises(InputError, match=next(iter(bad))):
+            FineConfig(**bad)
 
 
 def test_the_two_sided_cloud_distance_does_not_reward_vertices_off_the_surface():

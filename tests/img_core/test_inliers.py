@@ -124,3 +124,20 @@ def test_later_rounds_find_the_moved_points_the_first_round_missed(
     # a round that keeps too few points, or flags under the share, leaves nothing out
     assert not isolated_rounds(noisy, vertices, faces, 4.0, 0.02, 3, 2400).any()
     assert not isolated_rounds(clean, vertices, faces, 4.0, 0.02, 3, 100).any()
+
+
+def test_a_floor_on_the_robust_std_flags_only_the_farther_moved_points(
+        mesh_on_ellipsoid, on_ellipsoid, move_points):
+    """The floor (FineConfig.isolated_dense_floor on dense meshes) raises the bar: what it flags
+    is a subset of the unfloored test's, the farthest-moved points stay flagged, and a floor far
+    above the moves flags nothing."""
+    vertices, faces = mesh_on_ellipsoid
+    noisy, moved = move_points(on_ellipsoid(2500, 7), np.random.default_rng(8), 0.2, 0.05)
+    plain = isolated_outliers(noisy, vertices, faces, 4.0)
+    np.testing.assert_array_equal(plain, isolated_outliers(noisy, vertices, faces, 4.0, floor=0))
+    floored = isolated_outliers(noisy, vertices, faces, 4.0, floor=0.004)
+    assert (plain | ~floored).all() and floored.sum() < plain.sum()
+    far = moved & (np.abs(signed_offsets(noisy, vertices, faces)) > 0.03)
+    assert floored[far].mean() > 0.9
+    assert not isolated_outliers(noisy, vertices, faces, 4.0, floor=1.0).any()
+    assert not isolated_rounds(noisy, vertices, faces, 4.0, 0.02, 3, 100, floor=1.0).any()
