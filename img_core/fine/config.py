@@ -93,8 +93,8 @@ class FineConfig:
     / 3 mm 0.180 -> 0.178 -> 0.177, Max Planck 40 % / 1 mm 0.183 -> 0.178 -> 0.176 (0.170),
     rabbit 20 % / 1 mm 0.200 -> 0.199 -> 0.199; clean box 0.135 at all three, clean rabbit
     0.1563 -> 0.1573 -> 0.1583, clean Max Planck 0.0984 -> 0.0997 -> 0.1004, the iPhone scan
-    1.2489 -> 1.2505 (at 2); 36,002 vertices (with the isolated test, at 2): rabbit 0.1191 ->
-    0.1202, box 0.1275 -> 0.1267, Max Planck 0.0788 -> 0.0776."""
+    1.2489 -> 1.2505 (at 2); 36,002 vertices (with the unfloored isolated test, at 2): rabbit
+    0.1191 -> 0.1202, box 0.1275 -> 0.1267, Max Planck 0.0788 -> 0.0776."""
     final_bandwidth_scale: float = 1.0
     """The final projection's quadrics use ``surface_bandwidth`` times this (the vertex targets
     keep ``surface_bandwidth``): wider quadrics average more points, so a few moved points pull
