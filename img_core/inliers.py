@@ -119,10 +119,7 @@ def isolated_outliers(points: np.ndarray, vertices: np.ndarray, faces: np.ndarra
     mm (343 of them moved), 169 of Max Planck with 20 % / 1 mm (158 moved). ``floor``: the
     least the cloud's robust std may be, in the points' units (0: none).
     """
-    p = np.asarray(points, np.float64)
-    if len(p) < 2 or not np.isfinite(factor):
-        return np.zeros(len(p), bool)
-    return _stand_off(p, signed_offsets(p, vertices, faces), factor, k, floor)
+    return isolated_rounds(points, vertices, faces, factor, 0.0, 1, 0, k, floor)
 
 
 def _stand_off(p: np.ndarray, offsets: np.ndarray, factor: float, k: int,
