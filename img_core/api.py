@@ -228,6 +228,7 @@ def generate(
                     "loss_first_pass": f.loss_first, "kept_coarse": f.kept_r2,
                     "noise_spacings": f.noise, "skipped_noisy": f.skipped,
                     "outliers_left_out": f.outliers, "isolated_left_out": f.isolated,
+                    "wider_quadric_vertices": f.wider,
                     "filled_vertices": n_filled,
                     **counted,
                 },

@@ -95,6 +95,21 @@ class FineConfig:
     0.1563 -> 0.1573 -> 0.1583, clean Max Planck 0.0984 -> 0.0997 -> 0.1004, the iPhone scan
     1.2489 -> 1.2505 (at 2); 36,002 vertices (with the unfloored isolated test, at 2): rabbit
     0.1191 -> 0.1202, box 0.1275 -> 0.1267, Max Planck 0.0788 -> 0.0776."""
+    final_scale_gate: float = 0.75
+    """Sparse-noise test of the final projection (:mod:`img_core.fine.scales`; 0: off): when
+    the median over R3's vertices of the leave-one-out score of the first ``final_scales``
+    quadrics over the narrow ones' is below this, each vertex is projected onto the scale of
+    lowest score among those scoring below ``final_scale_margin`` x the narrow one. Seed 0,
+    2,562 vertices, fine PM in mm from the same fused R3, off -> on: box 60 % / 1 mm 0.279 ->
+    0.239 (coarse 0.249; ratio 0.66), Max Planck 40 % / 1 mm 0.184 -> 0.167 (coarse 0.170,
+    ratio 0.71); the clean shapes (ratio 0.91-4.3) and the iPhone scan (0.80) are unchanged.
+    See docs/benchmark.md for the rest of the grid and 36,002 vertices."""
+    final_scale_margin: float = 0.7
+    """A wider quadric replaces a vertex's narrow one only when it scores below this times the
+    narrow one's leave-one-out score (see ``final_scale_gate``)."""
+    final_scales: tuple[tuple[int, float], ...] = ((20, 1.5), (30, 2.0))
+    """The wider quadrics tried on sparse noise: (points, factor of the bandwidth); the narrow
+    one has ``surface_k`` points and factor 1."""
     final_bandwidth_scale: float = 1.0
     """The final projection's quadrics use ``surface_bandwidth`` times this (the vertex targets
     keep ``surface_bandwidth``): wider quadrics average more points, so a few moved points pull
@@ -273,6 +288,12 @@ class FineConfig:
             raise InputError(f"fine isolated_rounds must be >= 1, got {self.isolated_rounds}")
         if not self.final_stderr >= 0:
             raise InputError(f"fine final_stderr must be >= 0, got {self.final_stderr}")
+        if not self.final_scale_gate >= 0 or not 0 < self.final_scale_margin <= 1:
+            raise InputError("fine final_scale_gate must be >= 0 and final_scale_margin in "
+                             f"(0, 1], got {self.final_scale_gate} and {self.final_scale_margin}")
+        if not all(len(s) == 2 and s[0] >= 9 and s[1] > 0 for s in self.final_scales):
+            raise InputError("fine final_scales must be (points >= 9, bandwidth factor > 0) "
+                             f"pairs, got {self.final_scales}")
         if not self.final_crease > 0:
             raise InputError(f"fine final_crease must be positive, got {self.final_crease}")
         if not self.residual_gain > 0:

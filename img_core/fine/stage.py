@@ -47,6 +47,7 @@ from img_core.fine.config import FineConfig
 from img_core.fine.fusion import fuse_top_k
 from img_core.fine.local_meshes import LocalMeshes, build_local_meshes, local_faces
 from img_core.fine.safeguard import limit_strain, untangle
+from img_core.fine.scales import choose_scales
 from img_core.fine.surface import (
     fit_surface,
     project_to_local_quadrics,
@@ -104,6 +105,9 @@ class FineResult:
     """Points left out as outliers of a noisy cloud (``FineConfig.outlier_factors``)."""
     isolated: int = 0
     """Points left out as isolated outliers (``FineConfig.isolated_factor``)."""
+    wider: int = 0
+    """Vertices the final projection moved onto wider quadrics (``FineConfig.final_scale_gate``:
+    sparse noise); 0 on clean clouds."""
 
     @property
     def loss(self) -> float:
@@ -377,33 +381,66 @@ def fine_mapping(
 
     fused_r3 = fuse_top_k(lm.vertex_idx, lm.vertex_weight, np.concatenate(final), len(r2),
                           cfg.top_k, fallback=r2)
-    r3 = fused_r3
-    if (cfg.final_projection and cfg.surface_targets == "local"
-            and gate_noise <= cfg.final_max_noise):
-        r3 = limit_strain(r2, r3, reference.faces, cfg.max_strain)
-        onto, resid, *se = quadric_targets(p, r3, cfg, residuals=True, final=True,
-                                           stderr=cfg.final_stderr > 0)
-        share = np.clip(1.0 - resid / max(cfg.final_crease * spacing, 1e-300), 0.0, 1.0)
-        if se:
-            share *= significant_share(onto - r3, se[0], cfg.final_stderr)
-        r3 = r3 + share[:, None] * (onto - r3)
-    r3 = limit_strain(r2, r3, reference.faces, cfg.max_strain)
-    reverted = 0
-    # keep_better is checked before untangling too: when R3 is no better, skip that work.
-    r2_distance = cloud_distance(p, r2, reference.faces, cfg) if cfg.keep_better else 0.0
-    kept_r2 = cfg.keep_better and not _closer(p, r3, reference.faces, cfg, r2_distance)
-    if cfg.untangle and not kept_r2:
-        r3, reverted = untangle(r2, r3, reference.faces)
-        kept_r2 = cfg.keep_better and not _closer(p, r3, reference.faces, cfg, r2_distance)
-    if kept_r2:
-        r3 = r2.copy()
+    r3, reverted, kept_r2, wider = _finish(p, r2, fused_r3, reference.faces, cfg, spacing,
+                                           gate_noise)
     t4 = time.perf_counter()
     sizes = np.column_stack([np.diff(lm.vertex_ptr), np.diff(lm.point_ptr)])
     return FineResult(r3, tau, blocks.count, lm.count, sizes, float(loss1.mean()),
                       float(loss2.mean()),
                       {"divide": t1 - t0, "prepare": t2 - t1, "train": t3 - t2, "fuse": t4 - t3},
                       fused_r3, reverted, rejected, kept_r2, noise, False, n_outliers,
-                      n_isolated)
+                      n_isolated, wider)
+
+
+def _finish(p: np.ndarray, r2: np.ndarray, fused_r3: np.ndarray, faces: np.ndarray,
+            cfg: FineConfig, spacing: float, gate_noise: float
+            ) -> tuple[np.ndarray, int, bool, int]:
+    """R3 from the fused network outputs: the final projection, the strain limit, untangling
+    and ``keep_better``; returns (R3, vertices reverted by untangling, whether R2 was kept,
+    vertices projected onto wider quadrics)."""
+    r3 = fused_r3
+    wider = 0
+    if (cfg.final_projection and cfg.surface_targets == "local"
+            and gate_noise <= cfg.final_max_noise):
+        r3 = limit_strain(r2, r3, faces, cfg.max_strain)
+        if cfg.final_scale_gate > 0:
+            onto, resid, wider = _final_scales(p, r3, cfg)
+            se = [quadric_targets(p, r3, cfg, final=True, stderr=True)[1]] \
+                if cfg.final_stderr > 0 else []
+        else:
+            onto, resid, *se = quadric_targets(p, r3, cfg, residuals=True, final=True,
+                                               stderr=cfg.final_stderr > 0)
+        share = np.clip(1.0 - resid / max(cfg.final_crease * spacing, 1e-300), 0.0, 1.0)
+        if se:
+            share *= significant_share(onto - r3, se[0], cfg.final_stderr)
+        r3 = r3 + share[:, None] * (onto - r3)
+    r3 = limit_strain(r2, r3, faces, cfg.max_strain)
+    reverted = 0
+    # keep_better is checked before untangling too: when R3 is no better, skip that work.
+    r2_distance = cloud_distance(p, r2, faces, cfg) if cfg.keep_better else 0.0
+    kept_r2 = cfg.keep_better and not _closer(p, r3, faces, cfg, r2_distance)
+    if cfg.untangle and not kept_r2:
+        r3, reverted = untangle(r2, r3, faces)
+        kept_r2 = cfg.keep_better and not _closer(p, r3, faces, cfg, r2_distance)
+    if kept_r2:
+        r3 = r2.copy()
+    return r3, reverted, kept_r2, wider
+
+
+def _final_scales(p: np.ndarray, r3: np.ndarray, cfg: FineConfig) -> tuple[np.ndarray,
+                                                                             np.ndarray, int]:
+    """The final projection's targets, crease residuals and the count of vertices on wider
+    quadrics, the quadrics' size chosen for sparse noise (:mod:`img_core.fine.scales`)."""
+    h = cfg.surface_bandwidth
+    h = None if h is None else h * cfg.final_bandwidth_scale
+    wider = [(k, None if h is None else h * f) for k, f in cfg.final_scales]
+    choice = choose_scales(p, r3, (cfg.surface_k, h), wider, cfg.final_robust, cfg.final_tukey,
+                           cfg.final_scale_gate, cfg.final_scale_margin)
+    wider = int((choice.scale > 0).sum())
+    if wider:
+        log.info("fine: sparse noise (score ratio %.2f < %.2f): %d of %d vertices projected "
+                 "onto wider quadrics", choice.ratio, cfg.final_scale_gate, wider, len(r3))
+    return choice.projected, choice.max_residual, wider
 
 
 def _drop_isolated(points: np.ndarray, r2: np.ndarray, faces: np.ndarray, cfg: FineConfig,

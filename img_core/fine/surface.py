@@ -146,35 +146,66 @@ def sample_surface(fit: SurfaceFit, points: np.ndarray, n: int,
     return fit.to_world(np.column_stack([uv, w]))
 
 
-def project_to_local_quadrics(points: np.ndarray, queries: np.ndarray, k: int = 12,
-                              order: int = 2, robust: int = 0,
-                              bandwidth: float | None = None,
-                              residuals: bool = False, tukey: float = 4.685,
-                              stderr: bool = False) -> np.ndarray | tuple[np.ndarray, ...]:
-    """``queries: (n, 3)`` moved onto height surfaces fitted to their k nearest ``points``.
+@dataclass(frozen=True)
+class QuadricFits:
+    """Weighted local quadrics of a batch of queries (:func:`fit_local_quadrics`)."""
 
-    Per query: the k nearest points' principal frame (height along the least-variance axis), a
-    least-squares polynomial of ``order`` in (u, v) over them, and the query moved along the
-    height axis to it at its own (u, v). ``bandwidth`` (None: uniform weights) weighs each
-    point by exp(-(d / h)^2), d its distance to the query and h = ``bandwidth`` x the query's
-    distance to its 6th nearest point, in the frame and in the fit (a moving-least-squares
-    surface): the fit then follows the points next to the query instead of averaging its whole
-    neighbourhood. ``robust`` > 0 refits that many times with Tukey biweights of the residuals
-    (scale: 1.4826 x their median absolute value, c = ``tukey``), so outlying points stop
-    pulling the surface. All queries are solved together (batched normal equations), so this is
-    fast for tens of thousands of queries. Returns (n, 3) world; with ``residuals``, also (n,) the
-    largest height residual of each fit over its k points (a crease or a corner in the
-    neighbourhood, which no quadric follows, shows up there); with ``stderr``, also (n,) the
-    standard error of the fitted height at the query (see :func:`_height_stderr`), after the
-    residuals when both are asked for.
-    """
+    projected: np.ndarray
+    """(n, 3) world: each query moved along its fit's height axis onto the fit."""
+    design: np.ndarray
+    """(n, k, c) monomials of each fit's k points (nearest first)."""
+    weights: np.ndarray
+    """(n, k) final weights of the points (Gaussian x Tukey)."""
+    normal: np.ndarray
+    """(n, c, c) A^T W A as solved."""
+    query_design: np.ndarray
+    """(n, c) monomials of the queries."""
+    residuals: np.ndarray
+    """(n, k) signed height residuals of the points."""
+
+    def max_residual(self) -> np.ndarray:
+        """(n,) the largest |residual| of each fit over its k points (a crease or a corner in
+        the neighbourhood, which no quadric follows, shows up there)."""
+        return np.abs(self.residuals).max(axis=1)
+
+    def height_stderr(self) -> np.ndarray:
+        """(n,) standard error of each fitted height at its query (:func:`_height_stderr`)."""
+        return _height_stderr(self.design, self.weights, self.normal, self.query_design,
+                              self.residuals)
+
+    def loo_score(self, m: int, quantile: float) -> np.ndarray:
+        """(n,) the ``quantile`` of the leave-one-out height errors of each fit's ``m`` nearest
+        points: |r_i| / (1 - h_i), h_i = w_i a_i^T (A^T W A)^-1 a_i the point's leverage
+        (clipped at 0.98). A fit that follows a few moved points mispredicts its other points
+        when each is left out; one that interpolates clean detail predicts them."""
+        m = min(m, self.design.shape[1])
+        am = self.design[:, :m]
+        inv = np.linalg.inv(self.normal)
+        lev = self.weights[:, :m] * np.einsum("nkc,ncd,nkd->nk", am, inv, am)
+        loo = np.abs(self.residuals[:, :m]) / np.clip(1.0 - lev, 0.02, None)
+        return np.quantile(loo, quantile, axis=1)
+
+
+def fit_local_quadrics(points: np.ndarray, queries: np.ndarray, k: int = 12, order: int = 2,
+                       robust: int = 0, bandwidth: float | None = None,
+                       tukey: float = 4.685) -> QuadricFits:
+    """Per query: the k nearest ``points``' (weighted) principal frame, height along the
+    least-variance axis, a least-squares polynomial of ``order`` in (u, v) over them, and the
+    query moved along the height axis onto it at its own (u, v).
+
+    ``bandwidth`` (None: uniform weights) weighs each point by exp(-(d / h)^2), d its distance
+    to the query and h = ``bandwidth`` x the query's distance to its 6th nearest point, in the
+    frame and in the fit (a moving-least-squares surface): the fit then follows the points next
+    to the query instead of averaging its whole neighbourhood. ``robust`` > 0 refits that many
+    times with Tukey biweights of the residuals (scale: 1.4826 x their median absolute value,
+    c = ``tukey``), so outlying points stop pulling the surface. All queries are solved together
+    (batched normal equations), so this is fast for tens of thousands of queries. Needs
+    ``order`` >= 1 and k >= 1.5 x its coefficient count (:func:`order_for`)."""
     p = np.asarray(points, np.float64)
     q = np.asarray(queries, np.float64)
     k = min(k, len(p))
-    order = order_for(k, order)
-    if order == 0:
-        extra = [np.zeros(len(q))] * (int(residuals) + int(stderr))
-        return (q.copy(), *extra) if extra else q.copy()
+    if order < 1 or order_for(k, order) != order:
+        raise InputError(f"{k} points cannot fit local polynomials of order {order}")
     from scipy.spatial import cKDTree
 
     dist, nn = cKDTree(p).query(q, k=k)
@@ -206,13 +237,34 @@ def project_to_local_quadrics(points: np.ndarray, queries: np.ndarray, k: int = 
     aq = design_matrix(ql[:, :2] / scale[:, None], order)
     ql[:, 2] = np.einsum("nc,nc->n", aq, coeffs)
     out = origin + np.einsum("ni,nij->nj", ql, vt)
-    if not (residuals or stderr):
-        return out
     r = local[..., 2] - np.einsum("nkc,nc->nk", a, coeffs)
-    extra = [np.abs(r).max(axis=1)] if residuals else []
+    return QuadricFits(out, a, w, ata, aq, r)
+
+
+def project_to_local_quadrics(points: np.ndarray, queries: np.ndarray, k: int = 12,
+                              order: int = 2, robust: int = 0,
+                              bandwidth: float | None = None,
+                              residuals: bool = False, tukey: float = 4.685,
+                              stderr: bool = False) -> np.ndarray | tuple[np.ndarray, ...]:
+    """``queries: (n, 3)`` moved onto height surfaces fitted to their k nearest ``points``
+    (:func:`fit_local_quadrics`; the order is lowered for small k). Returns (n, 3) world; with
+    ``residuals``, also (n,) the largest height residual of each fit over its k points; with
+    ``stderr``, also (n,) the standard error of the fitted height at the query (see
+    :func:`_height_stderr`), after the residuals when both are asked for.
+    """
+    q = np.asarray(queries, np.float64)
+    k = min(k, len(points))
+    order = order_for(k, order)
+    if order == 0:
+        extra = [np.zeros(len(q))] * (int(residuals) + int(stderr))
+        return (q.copy(), *extra) if extra else q.copy()
+    fits = fit_local_quadrics(points, q, k, order, robust, bandwidth, tukey)
+    if not (residuals or stderr):
+        return fits.projected
+    extra = [fits.max_residual()] if residuals else []
     if stderr:
-        extra.append(_height_stderr(a, w, ata, aq, r))
-    return (out, *extra)
+        extra.append(fits.height_stderr())
+    return (fits.projected, *extra)
 
 
 def _height_stderr(a: np.ndarray, w: np.ndarray, ata: np.ndarray, aq: np.ndarray,

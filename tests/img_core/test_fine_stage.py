@@ -282,3 +282,27 @@ def test_generate_with_fine_keeps_isomorphism_and_does_not_lose_accuracy(ellipso
     pm_fine = pm_distance(fine, ref.faces, tv, tf).value
     assert pm_fine <= 1.02 * pm_coarse
     assert self_intersections(fine, ref.faces) <= self_intersections(coarse, ref.faces)
+
+
+def test_sparse_noise_is_projected_onto_wider_quadrics(case, move_points):
+    """40 % of the points moved by up to a third of a point spacing (the noise reads 0.13
+    spacings, under ``final_max_noise``), the isolated test off, no training: the final
+    projection alone. The narrow quadrics follow the moved points; with the
+    sparse-noise test (the default) most vertices take wider ones and R3 ends closer to the
+    ellipsoid, while on the clean cloud the test changes nothing."""
+    ref, points, r2, tv, tf = case
+    noisy, _ = move_points(points, np.random.default_rng(7), 0.4, 0.02)
+    cfg = FineConfig(epochs=0, isolated_share=1.0, max_rows_per_chunk=3000)
+    off = replace(cfg, final_scale_gate=0.0)
+    narrow = fine_mapping(noisy, ref, r2, off)
+    wide = fine_mapping(noisy, ref, r2, cfg)
+    pm = {k: pm_distance(r.vertices, ref.faces, tv, tf).value
+          for k, r in (("narrow", narrow), ("wide", wide))}
+    assert not narrow.kept_r2 and not wide.kept_r2
+    assert pm["wide"] < 0.9 * pm["narrow"]  # 0.0052 against 0.0061
+    clean = fine_mapping(points, ref, r2, cfg)
+    assert np.array_equal(clean.vertices, fine_mapping(points, ref, r2, off).vertices)
+    for bad in ({"final_scale_gate": -1.0}, {"final_scale_margin": 0.0},
+                {"final_scales": ((5, 1.5),)}):
+        with pytest.raises(InputError, match=next(iter(bad))):
+            FineConfig(**bad)
