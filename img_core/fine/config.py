@@ -102,8 +102,11 @@ class FineConfig:
     lowest score among those scoring below ``final_scale_margin`` x the narrow one. Seed 0,
     2,562 vertices, fine PM in mm from the same fused R3, off -> on: box 60 % / 1 mm 0.279 ->
     0.239 (coarse 0.249; ratio 0.66), Max Planck 40 % / 1 mm 0.184 -> 0.167 (coarse 0.170,
-    ratio 0.71); the clean shapes (ratio 0.91-4.3) and the iPhone scan (0.80) are unchanged.
-    See docs/benchmark.md for the rest of the grid and 36,002 vertices."""
+    ratio 0.71), box 40 % / 1 mm 0.210 -> 0.185 (coarse 0.201, ratio 0.63), at 36,002 vertices
+    0.245 -> 0.183 (coarse 0.216, ratio 0.56); the clean shapes (ratios 0.89-4.4) and the iPhone
+    scan (0.80 / 0.81) are unchanged. At 0.8 the scan went 1.243 -> 1.254. On such a cloud
+    ``keep_better`` measures the vertices against the chosen quadrics too. See
+    docs/benchmark.md for the rest of the grid."""
     final_scale_margin: float = 0.7
     """A wider quadric replaces a vertex's narrow one only when it scores below this times the
     narrow one's leave-one-out score (see ``final_scale_gate``)."""

@@ -36,7 +36,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -405,6 +405,9 @@ def _finish(p: np.ndarray, r2: np.ndarray, fused_r3: np.ndarray, faces: np.ndarr
         r3 = limit_strain(r2, r3, faces, cfg.max_strain)
         if cfg.final_scale_gate > 0:
             onto, resid, wider = _final_scales(p, r3, cfg)
+            if wider:
+                log.info("fine: sparse noise: %d of %d vertices projected onto wider quadrics",
+                         wider, len(r3))
             se = [quadric_targets(p, r3, cfg, final=True, stderr=True)[1]] \
                 if cfg.final_stderr > 0 else []
         else:
@@ -417,11 +420,12 @@ def _finish(p: np.ndarray, r2: np.ndarray, fused_r3: np.ndarray, faces: np.ndarr
     r3 = limit_strain(r2, r3, faces, cfg.max_strain)
     reverted = 0
     # keep_better is checked before untangling too: when R3 is no better, skip that work.
-    r2_distance = cloud_distance(p, r2, faces, cfg) if cfg.keep_better else 0.0
-    kept_r2 = cfg.keep_better and not _closer(p, r3, faces, cfg, r2_distance)
+    sparse = wider > 0
+    r2_distance = cloud_distance(p, r2, faces, cfg, sparse) if cfg.keep_better else 0.0
+    kept_r2 = cfg.keep_better and not _closer(p, r3, faces, cfg, r2_distance, sparse)
     if cfg.untangle and not kept_r2:
         r3, reverted = untangle(r2, r3, faces)
-        kept_r2 = cfg.keep_better and not _closer(p, r3, faces, cfg, r2_distance)
+        kept_r2 = cfg.keep_better and not _closer(p, r3, faces, cfg, r2_distance, sparse)
     if kept_r2:
         r3 = r2.copy()
     return r3, reverted, kept_r2, wider
@@ -436,11 +440,7 @@ def _final_scales(p: np.ndarray, r3: np.ndarray, cfg: FineConfig) -> tuple[np.nd
     wider = [(k, None if h is None else h * f) for k, f in cfg.final_scales]
     choice = choose_scales(p, r3, (cfg.surface_k, h), wider, cfg.final_robust, cfg.final_tukey,
                            cfg.final_scale_gate, cfg.final_scale_margin)
-    wider = int((choice.scale > 0).sum())
-    if wider:
-        log.info("fine: sparse noise (score ratio %.2f < %.2f): %d of %d vertices projected "
-                 "onto wider quadrics", choice.ratio, cfg.final_scale_gate, wider, len(r3))
-    return choice.projected, choice.max_residual, wider
+    return choice.projected, choice.max_residual, int((choice.scale > 0).sum())
 
 
 def _drop_isolated(points: np.ndarray, r2: np.ndarray, faces: np.ndarray, cfg: FineConfig,
@@ -463,11 +463,15 @@ def _drop_isolated(points: np.ndarray, r2: np.ndarray, faces: np.ndarray, cfg: F
 
 
 def cloud_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
-                   cfg: FineConfig) -> float:
+                   cfg: FineConfig, sparse: bool = False) -> float:
     """The two-sided distance of a mesh ``(vertices, faces)`` to a cloud ``points``, the
     cloud's analogue of the PM distance: the mean of the points' distance to the mesh's
     triangles and the vertices' distance to the cloud's surface (their projection onto its local
-    quadrics, ``quadric_targets``). No ground truth is involved.
+    quadrics, ``quadric_targets``). No ground truth is involved. On a ``sparse`` noise cloud
+    (the final projection's test, :mod:`img_core.fine.scales`) the vertices' side uses the
+    quadrics of the scale each vertex needs: the narrow ones follow the moved points, and with
+    them R2 at 36,002 vertices (box 40 % / 1 mm, seed 0) seemed closer than an R3 0.032 mm
+    nearer the truth (0.2157 against 0.1833 mm).
 
     The points' side alone favours a coarse mesh whose vertices stand off the surface: its
     chords then pass closer to the points between them. Max Planck at 2,562 vertices (seed 0,
@@ -477,15 +481,18 @@ def cloud_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
     quadrics, not the points' tangent planes: the surface curves away from a tangent plane, and
     the planes' side rewards vertices outside a sphere by about a tenth of the chords' sag.
     """
-    onto = quadric_targets(points, vertices, cfg)
+    if sparse:
+        onto = _final_scales(points, vertices, replace(cfg, final_scale_gate=np.inf))[0]
+    else:
+        onto = quadric_targets(points, vertices, cfg)
     off = float(np.linalg.norm(onto - vertices, axis=1).mean())
     return 0.5 * (pm_distance_to_points(vertices, faces, points) + off)
 
 
 def _closer(points: np.ndarray, r3: np.ndarray, faces: np.ndarray, cfg: FineConfig,
-            r2_distance: float) -> bool:
+            r2_distance: float, sparse: bool = False) -> bool:
     """Whether R3's ``cloud_distance`` is below ``r2_distance`` (R2's)."""
-    distance = cloud_distance(points, r3, faces, cfg)
+    distance = cloud_distance(points, r3, faces, cfg, sparse)
     if not distance < r2_distance:
         log.info("fine: R3 is no closer to the cloud than R2 (%.4g vs %.4g); keeping R2",
                  distance, r2_distance)

@@ -300,6 +300,11 @@ def test_sparse_noise_is_projected_onto_wider_quadrics(case, move_points):
           for k, r in (("narrow", narrow), ("wide", wide))}
     assert not narrow.kept_r2 and not wide.kept_r2
     assert pm["wide"] < 0.9 * pm["narrow"]  # 0.0052 against 0.0061
+    # keep_better's cloud distance on sparse noise measures the vertices against the quadrics
+    # each needs, and so it ranks the two meshes as the truth does.
+    assert wide.wider > 0 and narrow.wider == 0
+    assert cloud_distance(noisy, wide.vertices, ref.faces, cfg, sparse=True) < cloud_distance(
+        noisy, narrow.vertices, ref.faces, cfg, sparse=True)
     clean = fine_mapping(points, ref, r2, cfg)
     assert np.array_equal(clean.vertices, fine_mapping(points, ref, r2, off).vertices)
     for bad in ({"final_scale_gate": -1.0}, {"final_scale_margin": 0.0},
