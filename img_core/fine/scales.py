@@ -19,11 +19,16 @@ vertex takes the scale of lowest score among those scoring below ``margin`` x th
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from img_core.fine.surface import QuadricFits, fit_local_quadrics
+from img_core.fine.surface import (
+    QuadricFits,
+    fit_local_quadrics,
+    order_for,
+    project_to_local_quadrics,
+)
 
 SCORE_POINTS = 12
 """Leave-one-out errors are taken over each vertex's this many nearest points at every scale, so
@@ -45,6 +50,8 @@ class ScaleChoice:
     """Median over the queries of the first wider scale's score over the narrow one's."""
     scale: np.ndarray
     """(n,) int index of each query's scale (0: the narrow one)."""
+    stderr: np.ndarray | None = None
+    """(n,) the narrow quadrics' height standard error at each query, when asked for."""
 
 
 def _fit(points: np.ndarray, queries: np.ndarray, scale: tuple[int, float | None], robust: int,
@@ -62,6 +69,7 @@ def choose_scales(
     tukey: float,
     gate: float,
     margin: float,
+    stderr: bool = False,
 ) -> ScaleChoice:
     """Project ``queries: (n, 3)`` onto quadrics of ``points: (N, 3)`` at the scale each needs.
 
@@ -69,13 +77,22 @@ def choose_scales(
     the query's distance to its 6th nearest point or None; see :func:`fit_local_quadrics`).
     ``robust`` and ``tukey``: the fits' Tukey refits. ``gate``: the cloud counts as sparse
     noise when the median score ratio is below it (0: never). ``margin``: a wider scale must
-    score below this times the narrow one to be chosen.
+    score below this times the narrow one to be chosen. ``stderr``: also return the narrow
+    quadrics' standard errors. Narrow quadrics of fewer than 9 points, which
+    :func:`project_to_local_quadrics` fits at a lower order, are never replaced.
     """
+    n = len(queries)
+    keep = np.zeros(n, np.int64)
+    if gate <= 0 or order_for(min(narrow[0], len(points)), 2) < 2:
+        onto, resid, *se = project_to_local_quadrics(
+            points, queries, narrow[0], robust=robust, bandwidth=narrow[1], residuals=True,
+            tukey=tukey, stderr=stderr)
+        return ScaleChoice(onto, resid, 1.0, keep, se[0] if se else None)
     base = _fit(points, queries, narrow, robust, tukey)
-    n = len(base.projected)
-    choice = ScaleChoice(base.projected, base.max_residual(), 1.0, np.zeros(n, np.int64))
+    choice = ScaleChoice(base.projected, base.max_residual(), 1.0, keep,
+                         base.height_stderr() if stderr else None)
     usable = [s for s in wider if s[0] <= len(points)]
-    if gate <= 0 or not usable or n == 0:
+    if not usable or n == 0:
         return choice
     score0 = base.loo_score(SCORE_POINTS, SCORE_QUANTILE)
     fits = [_fit(points, queries, usable[0], robust, tukey)]
@@ -85,7 +102,7 @@ def choose_scales(
                       np.where(first > 0, np.inf, 1.0))
     ratio = float(np.median(ratios))
     if not ratio < gate:  # a clean cloud: the other scales are not needed
-        return ScaleChoice(base.projected, choice.max_residual, ratio, choice.scale)
+        return replace(choice, ratio=ratio)
     fits += [_fit(points, queries, scale, robust, tukey) for scale in usable[1:]]
     scores = np.stack([first, *(f.loo_score(SCORE_POINTS, SCORE_QUANTILE) for f in fits[1:])])
     eligible = np.where(scores < margin * score0, scores, np.inf)
@@ -93,4 +110,4 @@ def choose_scales(
     picked = np.isfinite(eligible[best, np.arange(n)])
     scale = np.where(picked, best + 1, 0)
     stack = np.stack([base.projected, *(f.projected for f in fits)])
-    return ScaleChoice(stack[scale, np.arange(n)], choice.max_residual, ratio, scale)
+    return replace(choice, projected=stack[scale, np.arange(n)], ratio=ratio, scale=scale)

@@ -47,7 +47,7 @@ from img_core.fine.config import FineConfig
 from img_core.fine.fusion import fuse_top_k
 from img_core.fine.local_meshes import LocalMeshes, build_local_meshes, local_faces
 from img_core.fine.safeguard import limit_strain, untangle
-from img_core.fine.scales import choose_scales
+from img_core.fine.scales import ScaleChoice, choose_scales
 from img_core.fine.surface import (
     fit_surface,
     project_to_local_quadrics,
@@ -187,19 +187,18 @@ def _prepare(points: np.ndarray, lm: LocalMeshes, r2: np.ndarray, faces: np.ndar
 
 
 def quadric_targets(points: np.ndarray, queries: np.ndarray, cfg: FineConfig,
-                    residuals: bool = False, final: bool = False, stderr: bool = False):
+                    final: bool = False) -> np.ndarray:
     """``queries`` projected onto their weighted local quadrics with ``cfg``'s settings: the
-    vertex targets use ``surface_robust`` and ``surface_tukey``; the final projection
-    (``final``) uses ``final_robust``, ``final_tukey`` and the bandwidth scaled by
-    ``final_bandwidth_scale``. ``residuals`` and ``stderr``: see
-    :func:`project_to_local_quadrics`."""
+    vertex targets use ``surface_robust`` and ``surface_tukey``; the final projection's narrow
+    quadrics (``final``; :func:`_final_scales` chooses among sizes) use ``final_robust``,
+    ``final_tukey`` and the bandwidth scaled by ``final_bandwidth_scale``."""
     h = cfg.surface_bandwidth
     bandwidth_scale = cfg.final_bandwidth_scale if final else 1.0
     robust = cfg.final_robust if final else cfg.surface_robust
     tukey = cfg.final_tukey if final else cfg.surface_tukey
     return project_to_local_quadrics(points, queries, cfg.surface_k, robust=robust,
                                      bandwidth=None if h is None else h * bandwidth_scale,
-                                     residuals=residuals, tukey=tukey, stderr=stderr)
+                                     tukey=tukey)
 
 
 def _match_grouped(xs: list[np.ndarray], ys: list[np.ndarray],
@@ -403,19 +402,16 @@ def _finish(p: np.ndarray, r2: np.ndarray, fused_r3: np.ndarray, faces: np.ndarr
     if (cfg.final_projection and cfg.surface_targets == "local"
             and gate_noise <= cfg.final_max_noise):
         r3 = limit_strain(r2, r3, faces, cfg.max_strain)
-        if cfg.final_scale_gate > 0:
-            onto, resid, wider = _final_scales(p, r3, cfg)
-            if wider:
-                log.info("fine: sparse noise: %d of %d vertices projected onto wider quadrics",
-                         wider, len(r3))
-            se = [quadric_targets(p, r3, cfg, final=True, stderr=True)[1]] \
-                if cfg.final_stderr > 0 else []
-        else:
-            onto, resid, *se = quadric_targets(p, r3, cfg, residuals=True, final=True,
-                                               stderr=cfg.final_stderr > 0)
-        share = np.clip(1.0 - resid / max(cfg.final_crease * spacing, 1e-300), 0.0, 1.0)
-        if se:
-            share *= significant_share(onto - r3, se[0], cfg.final_stderr)
+        choice = _final_scales(p, r3, cfg, stderr=cfg.final_stderr > 0)
+        onto = choice.projected
+        wider = int((choice.scale > 0).sum())
+        if wider:
+            log.info("fine: sparse noise: %d of %d vertices projected onto wider quadrics",
+                     wider, len(r3))
+        share = np.clip(1.0 - choice.max_residual / max(cfg.final_crease * spacing, 1e-300),
+                        0.0, 1.0)
+        if choice.stderr is not None:
+            share *= significant_share(onto - r3, choice.stderr, cfg.final_stderr)
         r3 = r3 + share[:, None] * (onto - r3)
     r3 = limit_strain(r2, r3, faces, cfg.max_strain)
     reverted = 0
@@ -431,16 +427,16 @@ def _finish(p: np.ndarray, r2: np.ndarray, fused_r3: np.ndarray, faces: np.ndarr
     return r3, reverted, kept_r2, wider
 
 
-def _final_scales(p: np.ndarray, r3: np.ndarray, cfg: FineConfig) -> tuple[np.ndarray,
-                                                                             np.ndarray, int]:
-    """The final projection's targets, crease residuals and the count of vertices on wider
-    quadrics, the quadrics' size chosen for sparse noise (:mod:`img_core.fine.scales`)."""
+def _final_scales(p: np.ndarray, r3: np.ndarray, cfg: FineConfig,
+                  stderr: bool = False) -> ScaleChoice:
+    """The final projection's quadrics of ``r3``'s vertices: ``cfg``'s final settings, their
+    size chosen for sparse noise (:mod:`img_core.fine.scales`; the narrow ones alone when
+    ``final_scale_gate`` is 0, as ``quadric_targets(..., final=True)``)."""
     h = cfg.surface_bandwidth
     h = None if h is None else h * cfg.final_bandwidth_scale
     wider = [(k, None if h is None else h * f) for k, f in cfg.final_scales]
-    choice = choose_scales(p, r3, (cfg.surface_k, h), wider, cfg.final_robust, cfg.final_tukey,
-                           cfg.final_scale_gate, cfg.final_scale_margin)
-    return choice.projected, choice.max_residual, int((choice.scale > 0).sum())
+    return choose_scales(p, r3, (cfg.surface_k, h), wider, cfg.final_robust, cfg.final_tukey,
+                         cfg.final_scale_gate, cfg.final_scale_margin, stderr)
 
 
 def _drop_isolated(points: np.ndarray, r2: np.ndarray, faces: np.ndarray, cfg: FineConfig,
@@ -482,7 +478,7 @@ def cloud_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
     the planes' side rewards vertices outside a sphere by about a tenth of the chords' sag.
     """
     if sparse:
-        onto = _final_scales(points, vertices, replace(cfg, final_scale_gate=np.inf))[0]
+        onto = _final_scales(points, vertices, replace(cfg, final_scale_gate=np.inf)).projected
     else:
         onto = quadric_targets(points, vertices, cfg)
     off = float(np.linalg.norm(onto - vertices, axis=1).mean())

@@ -77,3 +77,22 @@ def test_sparse_noise_takes_wider_quadrics_and_clean_detail_keeps_the_narrow_one
     assert kept.ratio >= 0.8 and not kept.scale.any()
     assert np.array_equal(kept.projected, narrow)
     assert np.abs(kept.projected[:, 2] - height(kept.projected[:, :2])).mean() < 1e-3
+
+
+def test_narrow_quadrics_of_few_points_are_fitted_at_a_lower_order_and_kept():
+    """A ``surface_k`` under 9 points cannot fit a quadric: the narrow fit is the lowered-order
+    one of project_to_local_quadrics, with its standard errors, whatever the gate says."""
+    rng = np.random.default_rng(3)
+    cloud, queries, _ = _plane(rng, 1500, 0.4, 2.0)
+    onto, resid, se = project_to_local_quadrics(cloud, queries, 6, robust=5, bandwidth=0.7,
+                                                tukey=2.0, residuals=True, stderr=True)
+    chosen = choose_scales(cloud, queries, (6, 0.7), WIDER, 5, 2.0, gate=0.8, margin=0.7,
+                           stderr=True)
+    assert np.array_equal(chosen.projected, onto) and np.array_equal(chosen.max_residual, resid)
+    assert np.array_equal(chosen.stderr, se) and not chosen.scale.any()
+    wide = choose_scales(cloud, queries, NARROW, WIDER, 5, 2.0, gate=0.8, margin=0.7,
+                         stderr=True)
+    _, se12 = project_to_local_quadrics(cloud, queries, 12, robust=5, bandwidth=0.7, tukey=2.0,
+                                        stderr=True)
+    assert wide.scale.any() and np.array_equal(wide.stderr, se12)
+    assert choose_scales(cloud, queries, NARROW, WIDER, 5, 2.0, 0.8, 0.7).stderr is None
