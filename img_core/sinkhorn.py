@@ -46,6 +46,10 @@ cost of the one-to-one match 1.002-1.033 x the exact Euclidean assignment):
   silently became the greedy nearest-free-target assignment, computed densely: 20 s of a 37-s
   global stage. With the check, 2,562 vertices, 5 seeds: global mapping 23 s instead of 37-42,
   the same PM on the clean shapes within their spread, the iPhone scan 1.30 -> 1.21 mm.
+* On a CPU the multiscale problem's support (exact k nearest neighbours by a grid search), its
+  sparse iterations and the assignment are compiled loops (``img_core.sinkhorn_kernels``,
+  ``SinkhornConfig.kernels``): the same arithmetic as the torch code, which CUDA keeps, with
+  the dispatch of a few hundred small tensor operations gone.
 * The match is the row argmax of the plan, then, when N <= M, a greedy fix-up makes it
   one-to-one: a target claimed by several sources keeps the one with the largest plan entry and
   the others take their best free target, repeated until no target is claimed twice (costs
@@ -63,6 +67,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import torch
 
+from img_core import sinkhorn_kernels
 from img_core.errors import ImgError, InputError
 
 log = logging.getLogger(__name__)
@@ -70,7 +75,6 @@ log = logging.getLogger(__name__)
 _MASKED = -1.0e5  # potential of padded entries: their kernel entries are negligible
 _TINY = torch.finfo(torch.float32).tiny
 _WARM_TOLERANCE_FACTOR = 5.0  # a warm solve this far off its marginals is solved cold
-_KNN_EPS = 0.5  # approximate neighbours (within 1.5x the true distances) are enough here
 
 
 @dataclass(frozen=True)
@@ -109,6 +113,11 @@ class SinkhornConfig:
     """Warm multiscale solves may reuse the previous solve's sparse support (its pairs, repriced
     at the new positions) this many times in a row before it is rebuilt; 0: rebuild every time.
     The support (coarse plan and k-NN queries) is ~3/4 of a warm solve."""
+    kernels: str = "auto"
+    """Multiscale problems on a CPU: ``auto`` builds the sparse support, runs its Sinkhorn
+    iterations and the one-to-one assignment as compiled loops (``img_core.sinkhorn_kernels``);
+    ``torch``: as torch operations, which CUDA problems always use. The same support and
+    arithmetic: the matches agree up to float32 rounding."""
 
 
 @dataclass(frozen=True)
@@ -167,6 +176,9 @@ def _check_config(config: SinkhornConfig) -> None:
         raise InputError("SinkhornConfig needs iterations >= 1 and stage_iterations >= 0")
     if config.support_reuse < 0:
         raise InputError(f"SinkhornConfig.support_reuse must be >= 0, got {config.support_reuse}")
+    if config.kernels not in ("auto", "torch"):
+        raise InputError(
+            f"SinkhornConfig.kernels must be 'auto' or 'torch', got {config.kernels!r}")
     if config.coarse_cell <= 0 or config.neighbours < 1 or config.near_neighbours < 0:
         raise InputError("SinkhornConfig needs coarse_cell > 0, neighbours >= 1 and "
                          "near_neighbours >= 0")
@@ -487,7 +499,7 @@ def _knn(points: torch.Tensor, queries: list[torch.Tensor], ks: list[int]) -> to
     for query, k in zip(queries, ks):
         k = min(k, points.shape[0])
         if k > 0:
-            _, index = tree.query(query.cpu().numpy(), k=k, eps=_KNN_EPS)
+            _, index = tree.query(query.cpu().numpy(), k=k, workers=torch.get_num_threads())
             found.append(np.asarray(index, dtype=np.int64).reshape(-1, k))
     return torch.from_numpy(np.concatenate(found, axis=1)).to(points.device)
 
@@ -534,7 +546,8 @@ def _multiscale(
     from_x = plan.T @ xc / plan.sum(0)[:, None]  # (Cy, 3) where each target cell comes from
     to_x = y + (from_x - yc)[ly]
     k, near = config.neighbours, config.near_neighbours
-    edges = _edges(x, y, _knn(y, [to_y, x], [k, near]), _knn(x, [to_x], [k]))
+    edges = _support(x, y, _neighbours(y, [to_y, x], [k, near], config),
+                     _neighbours(x, [to_x], [k], config), config)
     a = torch.ones(n, device=x.device)
     b = torch.full((m,), n / m, device=x.device)
     if g0 is None:
@@ -543,7 +556,7 @@ def _multiscale(
         fine = _schedule(coarse_eps * config.scaling, config.epsilon, config.scaling)
     else:
         fine, g = [config.epsilon], g0
-    f, g, it_fine = _solve_sparse(edges, a, b, g, fine, config)
+    f, g, it_fine = _sparse_solve(edges, a, b, g, fine, config)
     return edges, f, g, it_coarse + it_fine
 
 
@@ -633,6 +646,71 @@ def _assign_sparse(
     return choice
 
 
+def _compiled(config: SinkhornConfig, x: torch.Tensor) -> bool:
+    return config.kernels == "auto" and x.device.type == "cpu"
+
+
+def _np(t: torch.Tensor, dtype: type) -> np.ndarray:
+    return np.ascontiguousarray(t.numpy(), dtype=dtype)
+
+
+def _neighbours(
+    points: torch.Tensor, queries: list[torch.Tensor], ks: list[int], config: SinkhornConfig
+) -> torch.Tensor:
+    """``_knn``, compiled on CPU (a grid search; the same neighbours up to ties)."""
+    if not _compiled(config, points):
+        return _knn(points, queries, ks)
+    pts = _np(points, np.float32)
+    grid = sinkhorn_kernels.grid(pts)
+    found = [sinkhorn_kernels.knn(pts, *grid, _np(q, np.float32), k)
+             for q, k in zip(queries, ks) if k > 0]
+    return torch.from_numpy(np.concatenate(found, axis=1))
+
+
+def _support(
+    x: torch.Tensor, y: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor,
+    config: SinkhornConfig,
+) -> _Edges:
+    """``_edges``, compiled on CPU (``SinkhornConfig.kernels``)."""
+    if not _compiled(config, x):
+        return _edges(x, y, rows, cols)
+    arrays = sinkhorn_kernels.support(
+        _np(rows, np.int64), _np(cols, np.int64), _np(x, np.float32), _np(y, np.float32))
+    return _Edges(*(torch.from_numpy(a) for a in arrays))
+
+
+def _sparse_solve(
+    edges: _Edges, a: torch.Tensor, b: torch.Tensor, g: torch.Tensor, epsilons: list[float],
+    config: SinkhornConfig,
+) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """``_solve_sparse``, compiled on CPU."""
+    if not _compiled(config, a):
+        return _solve_sparse(edges, a, b, g, epsilons, config)
+    f, g, iterations = sinkhorn_kernels.solve(
+        edges.crow.numpy(), edges.col.numpy(), _np(edges.cost, np.float32), _np(a, np.float32),
+        _np(b, np.float32), _np(g, np.float32), np.asarray(epsilons, dtype=np.float64),
+        config.stage_iterations, config.iterations, config.tolerance, config.over_relaxation,
+    )
+    return torch.from_numpy(f), torch.from_numpy(g), int(iterations)
+
+
+def _sparse_assign(
+    edges: _Edges, x: torch.Tensor, y: torch.Tensor, f: torch.Tensor, g: torch.Tensor,
+    config: SinkhornConfig,
+) -> torch.Tensor:
+    """``_assign_sparse``, compiled on CPU."""
+    if not _compiled(config, x):
+        return _assign_sparse(edges, x, y, f, g, config.one_to_one)
+    choice, rounds = sinkhorn_kernels.assign(
+        edges.crow.numpy(), edges.col.numpy(), _np(edges.cost, np.float32), _np(x, np.float32),
+        _np(y, np.float32), _np(f, np.float32), _np(g, np.float32), config.one_to_one,
+    )
+    if rounds < 0:
+        raise ImgError("Sinkhorn assignment produced non-finite plan values")
+    log.debug("one-to-one fix-up took %d rounds", rounds)
+    return torch.from_numpy(choice)
+
+
 def _finite(*tensors: torch.Tensor) -> bool:
     return all(bool(torch.isfinite(t).all()) for t in tensors)
 
@@ -713,7 +791,7 @@ def match(
             )
             if reuse:
                 edges = _repriced(warm.edges, xb[0], yb[0])
-                f, g, iterations = _solve_sparse(
+                f, g, iterations = _sparse_solve(
                     edges, torch.ones(n, device=x.device), torch.full((m,), n / m, device=x.device),
                     g0, [config.epsilon], config,
                 )
@@ -728,7 +806,7 @@ def match(
                 log.debug("warm Sinkhorn solve did not converge; solving cold")
                 edges, f, g, iterations = _multiscale(xb[0], yb[0], None, config)
                 reused = 0
-            index = _assign_sparse(edges, xb[0], yb[0], f, g, config.one_to_one)
+            index = _sparse_assign(edges, xb[0], yb[0], f, g, config)
             support = (edges.row, edges.col)
         cost = float((x.detach() - y.detach()[index]).norm(dim=1).mean())
     state = SinkhornState(f=f, g=g, epsilon=config.epsilon, scale=float(scale[0]),

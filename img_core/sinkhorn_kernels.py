@@ -1,0 +1,429 @@
+"""Compiled CPU kernels of the sparse Sinkhorn match: support, scaling iterations, assignment.
+
+``img_core.sinkhorn`` runs a large problem (global mapping's 2,500 x 2,500 at every step) on a
+sparse support of ~50k pairs. In torch each of the solve's ~25 iterations and the assignment's
+rounds are a dozen small tensor operations, and their dispatch dominated: on the 2-core AMD
+CPU a cold match took 42-52 ms, of which the support build, the sparse iterations and the
+one-to-one fix-up were 6, 14 and 8 ms. These numba kernels do the same arithmetic as loops over
+the CSR arrays (float32, the same clamps, stopping rule and over-relaxation safeguard, the same
+tie-breaking), so they return the same support and assignment and potentials equal to rounding.
+They run on CPU tensors' numpy views; CUDA problems keep the torch code. The first call in a
+fresh checkout compiles them (a few seconds, cached beside this file).
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+_TINY = np.float32(np.finfo(np.float32).tiny)
+_LOW = np.float32(-80.0)  # the torch path's exponent clamp (its exp's fast range)
+_HIGH = np.float32(60.0)
+# IEEE division (inf / NaN as torch gives them, no ZeroDivisionError), cached compilation.
+_jit = nb.njit(cache=True, error_model="numpy")
+
+
+@_jit
+def grid(points: np.ndarray, factor: float = 1.5) -> tuple:
+    """Uniform grid over ``points`` (P, 3) float32 for :func:`knn`: lower corner (3,), cells
+    per axis (3,), CSR cell offsets and the point order, cell size.
+
+    ``factor`` * P^(1/3) cells along the longest side; 1.5 puts about 3 points of a 2,500-point
+    surface in each occupied cell (k = 12 queries: 0.5 -> 5.9 ms, 1 -> 4.1, 1.5 -> 4.0, 3 -> 5.2).
+    """
+    p = points.shape[0]
+    lo = np.empty(3, np.float64)
+    hi = np.empty(3, np.float64)
+    for d in range(3):
+        lo[d] = points[:, d].min()
+        hi[d] = points[:, d].max()
+    extent = max((hi - lo).max(), 1e-12)
+    cell = extent / max(np.cbrt(p) * factor, 1.0) * 1.0001
+    dims = np.empty(3, np.int64)
+    for d in range(3):
+        dims[d] = int((hi[d] - lo[d]) / cell) + 1
+    label = np.empty(p, np.int64)
+    offsets = np.zeros(dims[0] * dims[1] * dims[2] + 1, np.int64)
+    for i in range(p):
+        c0 = min(int((points[i, 0] - lo[0]) / cell), dims[0] - 1)
+        c1 = min(int((points[i, 1] - lo[1]) / cell), dims[1] - 1)
+        c2 = min(int((points[i, 2] - lo[2]) / cell), dims[2] - 1)
+        label[i] = (c0 * dims[1] + c1) * dims[2] + c2
+        offsets[label[i] + 1] += 1
+    for c in range(offsets.shape[0] - 1):
+        offsets[c + 1] += offsets[c]
+    order = np.empty(p, np.int64)
+    fill = offsets[:-1].copy()
+    for i in range(p):
+        order[fill[label[i]]] = i
+        fill[label[i]] += 1
+    return lo, dims, offsets, order, cell
+
+
+@_jit
+def _gap(q, start, cell):
+    """Squared distance from coordinate q to the interval [start, start + cell]."""
+    if q < start:
+        return (start - q) ** 2
+    if q > start + cell:
+        return (q - start - cell) ** 2
+    return 0.0
+
+
+@_jit
+def knn(points, lo, dims, offsets, order, cell, queries, k):
+    """(Q, k) int64 indices of the k nearest ``points`` of each query, nearest first (exact;
+    ties in point order). Searches rings of cells around the query's cell until no unvisited
+    cell can hold a point closer than the k-th found."""
+    q_count = queries.shape[0]
+    k = min(k, points.shape[0])
+    out = np.empty((q_count, k), np.int64)
+    best_d = np.empty(k, np.float64)
+    best_i = np.empty(k, np.int64)
+    c = np.empty(3, np.int64)
+    for qi in range(q_count):
+        qx, qy, qz = queries[qi, 0], queries[qi, 1], queries[qi, 2]
+        for d in range(3):
+            c[d] = min(max(int(np.floor((queries[qi, d] - lo[d]) / cell)), 0), dims[d] - 1)
+        found = 0
+        r = 0
+        while True:
+            for a in range(max(c[0] - r, 0), min(c[0] + r, dims[0] - 1) + 1):
+                gap_a = _gap(qx, lo[0] + cell * a, cell)
+                for b in range(max(c[1] - r, 0), min(c[1] + r, dims[1] - 1) + 1):
+                    gap_ab = gap_a + _gap(qy, lo[1] + cell * b, cell)
+                    if found == k and gap_ab >= best_d[k - 1]:
+                        continue
+                    ring = abs(a - c[0]) == r or abs(b - c[1]) == r
+                    step = 1 if ring else 2 * r
+                    z = max(c[2] - r, 0) if ring else c[2] - r
+                    while z <= min(c[2] + r, dims[2] - 1):
+                        # Cells farther than the k-th found cannot hold a nearer point.
+                        if z >= 0 and not (found == k and gap_ab + _gap(
+                                qz, lo[2] + cell * z, cell) >= best_d[k - 1]):
+                            cid = (a * dims[1] + b) * dims[2] + z
+                            for s in range(offsets[cid], offsets[cid + 1]):
+                                i = order[s]
+                                dx = points[i, 0] - qx
+                                dy = points[i, 1] - qy
+                                dz = points[i, 2] - qz
+                                dist = dx * dx + dy * dy + dz * dz
+                                if found < k or dist < best_d[found - 1]:
+                                    t = found if found < k else k - 1
+                                    while t > 0 and best_d[t - 1] > dist:
+                                        best_d[t] = best_d[t - 1]
+                                        best_i[t] = best_i[t - 1]
+                                        t -= 1
+                                    best_d[t] = dist
+                                    best_i[t] = i
+                                    if found < k:
+                                        found += 1
+                        z += step if step > 0 else 1
+            # Every unvisited point lies beyond one of the visited block's inner faces.
+            bound = np.inf
+            for d in range(3):
+                if c[d] - r > 0:
+                    bound = min(bound, queries[qi, d] - (lo[d] + cell * (c[d] - r)))
+                if c[d] + r + 1 < dims[d]:
+                    bound = min(bound, lo[d] + cell * (c[d] + r + 1) - queries[qi, d])
+            if found == k and (bound == np.inf or best_d[k - 1] <= bound * bound):
+                break
+            if bound == np.inf:  # the block covers the whole grid
+                break
+            r += 1
+        out[qi, :found] = best_i[:found]
+    return out
+
+
+@_jit
+def support(
+    rows: np.ndarray, cols: np.ndarray, x: np.ndarray, y: np.ndarray
+) -> tuple[np.ndarray, ...]:
+    """CSR union of candidate pairs, both ways round.
+
+    Args:
+        rows: (N, k) int64 candidate targets of each source; cols: (M, k') int64 candidate
+            sources of each target; x: (N, 3), y: (M, 3) float32 points.
+
+    Returns:
+        row, col, crow, cost (pairs sorted by source, then target) and t_row, t_col, t_crow,
+        t_cost (the transpose: sorted by target, then source), as ``sinkhorn._Edges``.
+    """
+    n, kr = rows.shape
+    m, kc = cols.shape
+    start = np.zeros(n + 1, np.int64)
+    for i in range(n):
+        start[i + 1] += kr
+    for j in range(m):
+        for t in range(kc):
+            start[cols[j, t] + 1] += 1
+    for i in range(n):
+        start[i + 1] += start[i]
+    bucket = np.empty(start[n], np.int64)
+    fill = start[:n].copy()
+    for i in range(n):
+        for t in range(kr):
+            bucket[fill[i]] = rows[i, t]
+            fill[i] += 1
+    for j in range(m):
+        for t in range(kc):
+            i = cols[j, t]
+            bucket[fill[i]] = j
+            fill[i] += 1
+    crow = np.zeros(n + 1, np.int64)
+    col = np.empty(start[n], np.int64)
+    e = 0
+    for i in range(n):
+        lo, hi = start[i], start[i + 1]
+        for q in range(lo + 1, hi):  # insertion sort: a few dozen candidates per source
+            v = bucket[q]
+            r = q - 1
+            while r >= lo and bucket[r] > v:
+                bucket[r + 1] = bucket[r]
+                r -= 1
+            bucket[r + 1] = v
+        last = -1
+        for q in range(lo, hi):
+            if bucket[q] != last:
+                last = bucket[q]
+                col[e] = last
+                e += 1
+        crow[i + 1] = e
+    col = col[:e]
+    row = np.empty(e, np.int64)
+    cost = np.empty(e, np.float32)
+    t_crow = np.zeros(m + 1, np.int64)
+    for i in range(n):
+        for p in range(crow[i], crow[i + 1]):
+            j = col[p]
+            row[p] = i
+            d0 = x[i, 0] - y[j, 0]
+            d1 = x[i, 1] - y[j, 1]
+            d2 = x[i, 2] - y[j, 2]
+            cost[p] = d0 * d0 + d1 * d1 + d2 * d2
+            t_crow[j + 1] += 1
+    for j in range(m):
+        t_crow[j + 1] += t_crow[j]
+    t_fill = t_crow[:m].copy()
+    t_row = np.empty(e, np.int64)
+    t_col = np.empty(e, np.int64)
+    t_cost = np.empty(e, np.float32)
+    for p in range(e):  # sources ascend, so each target's sources come out sorted
+        j = col[p]
+        q = t_fill[j]
+        t_fill[j] += 1
+        t_row[q] = j
+        t_col[q] = row[p]
+        t_cost[q] = cost[p]
+    return row, col, crow, cost, t_row, t_col, t_crow, t_cost
+
+
+@_jit
+def _rows_times(crow, col, kernel, v, out):
+    """out = K v for the CSR kernel."""
+    for i in range(crow.shape[0] - 1):
+        acc = np.float32(0.0)
+        for p in range(crow[i], crow[i + 1]):
+            acc += kernel[p] * v[col[p]]
+        out[i] = acc
+
+
+@_jit
+def _cols_times(crow, col, kernel, u, out):
+    """out = K^T u for the CSR kernel (each target's terms added in source order)."""
+    out[:] = 0.0
+    for i in range(crow.shape[0] - 1):
+        ui = u[i]
+        for p in range(crow[i], crow[i + 1]):
+            out[col[p]] += kernel[p] * ui
+
+
+@_jit
+def _relaxed(new, old, mass, relax):
+    """new <- new^relax old^(1 - relax) where mass > 0, else 0 (as the torch path)."""
+    rest = np.float32(1.0) - relax
+    for i in range(new.shape[0]):
+        new[i] = new[i] ** relax * old[i] ** rest if mass[i] > 0 else np.float32(0.0)
+
+
+@_jit
+def _marginal_error(u, kv, a, a_sum):
+    err = np.float32(0.0)
+    for i in range(u.shape[0]):
+        err += abs(u[i] * kv[i] - a[i])
+    return err / a_sum
+
+
+@_jit
+def _all_finite(v):
+    return np.isfinite(v).all()
+
+
+@_jit
+def _iterate(crow, col, kernel, a, b, iterations, tolerance, omega):
+    """``sinkhorn._iterate`` for one sparse problem; tolerance < 0: no early stop."""
+    n, m = a.shape[0], b.shape[0]
+    u = np.ones(n, np.float32)
+    v = np.ones(m, np.float32)
+    safe_u, safe_v = u.copy(), v.copy()
+    kv = np.empty(n, np.float32)
+    ktu = np.empty(m, np.float32)
+    a_sum = a.sum()
+    relax = np.float32(1.0)
+    relaxing = False
+    done = 0
+    for it in range(iterations):
+        _rows_times(crow, col, kernel, v, kv)
+        if tolerance >= 0 and it > 0:
+            err = _marginal_error(u, kv, a, a_sum)
+            if relaxing and not np.isfinite(err):
+                # Over-relaxation diverged: back to the last finite scalings, omega = 1.
+                u[:] = safe_u
+                v[:] = safe_v
+                relax = np.float32(1.0)
+                _rows_times(crow, col, kernel, v, kv)
+                err = _marginal_error(u, kv, a, a_sum)
+            if err < tolerance:
+                break
+            safe_u[:] = u
+            safe_v[:] = v
+        u_new = a / np.maximum(kv, _TINY)
+        if relaxing:
+            _relaxed(u_new, u, a, relax)
+        u = u_new
+        _cols_times(crow, col, kernel, u, ktu)
+        v_new = b / np.maximum(ktu, _TINY)
+        if relaxing:
+            _relaxed(v_new, v, b, relax)
+        v = v_new
+        if omega != 1.0 and not relaxing:
+            relaxing = True
+            relax = np.float32(omega)
+        done += 1
+    if not (_all_finite(u) and _all_finite(v)):
+        u, v = safe_u, safe_v
+    return u, v, done
+
+
+@_jit
+def solve(crow, col, cost, a, b, g, epsilons, stage_iterations, iterations, tolerance, omega):
+    """``sinkhorn._solve_sparse`` on CSR arrays: balanced Sinkhorn restricted to the support.
+
+    Args:
+        crow (N + 1,), col (E,) int64, cost (E,) float32: the support; a (N,), b (M,) float32
+        masses; g (M,) float32 initial target potential; epsilons (S,) float64 stages.
+
+    Returns:
+        f (N,), g (M,) float32 potentials and the iterations run.
+    """
+    n = a.shape[0]
+    g = g.copy()
+    f = np.empty(n, np.float32)
+    for i in range(n):  # the hard c-transform of g: every kernel row peaks at exp(0)
+        best = -np.inf
+        for p in range(crow[i], crow[i + 1]):
+            best = max(best, g[col[p]] - cost[p])
+        f[i] = -best
+    kernel = np.empty(cost.shape[0], np.float32)
+    total = 0
+    stages = epsilons.shape[0]
+    for s in range(stages):
+        eps = np.float32(epsilons[s])
+        last = s == stages - 1
+        for i in range(n):
+            fi = f[i]
+            for p in range(crow[i], crow[i + 1]):
+                z = (fi + g[col[p]] - cost[p]) / eps
+                kernel[p] = np.exp(min(max(z, _LOW), _HIGH))
+        u, v, done = _iterate(
+            crow, col, kernel, a, b,
+            iterations if last else stage_iterations,
+            tolerance if last else -1.0,
+            omega if last else 1.0,
+        )
+        total += done
+        f = f + eps * np.log(np.maximum(u, _TINY))
+        g = g + eps * np.log(np.maximum(v, _TINY))
+    return f, g, total
+
+
+@_jit
+def _best_free(x, y, f, g, i, taken):
+    """Best untaken target of source i over all targets (-1, -inf if none)."""
+    best, pick = -np.inf, -1
+    for j in range(y.shape[0]):
+        if taken[j]:
+            continue
+        gj = g[j] if np.isfinite(g[j]) else np.float32(0.0)
+        s = np.float32(2.0) * (x[i, 0] * y[j, 0] + x[i, 1] * y[j, 1] + x[i, 2] * y[j, 2]) + (
+            gj - (y[j, 0] * y[j, 0] + y[j, 1] * y[j, 1] + y[j, 2] * y[j, 2]))
+        if s > best:
+            best, pick = s, j
+    fi = f[i] if np.isfinite(f[i]) else np.float32(0.0)
+    return pick, best + fi - (x[i, 0] * x[i, 0] + x[i, 1] * x[i, 1] + x[i, 2] * x[i, 2])
+
+
+@_jit
+def _edge_best(crow, col, score, i, taken):
+    """Source i's edge of largest score whose target is free (first one on ties)."""
+    best, pick = -np.inf, -1
+    for p in range(crow[i], crow[i + 1]):
+        s = score[p]
+        if s > best and not taken[col[p]]:
+            best, pick = s, col[p]
+    return pick, best
+
+
+@_jit
+def assign(crow, col, cost, x, y, f, g, one_to_one):
+    """``sinkhorn._assign_sparse``: (N,) plan row argmax over the support, then, when
+    ``one_to_one`` and N <= M, rounds in which a target claimed by several sources keeps the
+    largest plan entry (the first claim on ties) and the others take their best free target.
+    Returns the assignment and the rounds run (-1: a round found no winner, non-finite plan)."""
+    n, m = x.shape[0], y.shape[0]
+    score = np.empty(cost.shape[0], np.float32)
+    for i in range(n):
+        for p in range(crow[i], crow[i + 1]):
+            score[p] = f[i] + g[col[p]] - cost[p]
+    taken = np.zeros(m, np.bool_)
+    choice = np.empty(n, np.int64)
+    value = np.empty(n, np.float32)
+    for i in range(n):
+        choice[i], value[i] = _edge_best(crow, col, score, i, taken)
+        if choice[i] < 0:  # no finite plan entry on the support (e.g. underflow)
+            choice[i], value[i] = _best_free(x, y, f, g, i, taken)
+    if not one_to_one or n > m:
+        return choice, 0
+    pending = np.arange(n)
+    top = np.empty(m, np.float32)
+    first = np.empty(m, np.int64)
+    rounds = 0
+    while pending.shape[0] > 0:
+        rounds += 1
+        for q in range(pending.shape[0]):
+            top[choice[pending[q]]] = -np.inf
+            first[choice[pending[q]]] = -1
+        for q in range(pending.shape[0]):
+            j = choice[pending[q]]
+            top[j] = max(top[j], value[pending[q]])
+        for q in range(pending.shape[0]):
+            j = choice[pending[q]]
+            if first[j] < 0 and value[pending[q]] >= top[j]:
+                first[j] = q
+        lost = 0
+        for q in range(pending.shape[0]):
+            j = choice[pending[q]]
+            if first[j] == q:
+                taken[j] = True
+            else:
+                pending[lost] = pending[q]
+                lost += 1
+        if lost == pending.shape[0]:
+            return choice, -1
+        pending = pending[:lost]
+        for q in range(lost):
+            i = pending[q]
+            choice[i], value[i] = _edge_best(crow, col, score, i, taken)
+            if choice[i] < 0:  # every candidate taken: look at every free target
+                choice[i], value[i] = _best_free(x, y, f, g, i, taken)
+    return choice, rounds

@@ -1,0 +1,138 @@
+"""The compiled CPU kernels of the sparse match against the torch code they replace."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial import cKDTree
+
+from img_core import sinkhorn as sk
+from img_core import sinkhorn_kernels as kernels
+from img_core.errors import InputError
+
+COMPILED = sk.SinkhornConfig()
+TORCH = dataclasses.replace(COMPILED, kernels="torch")
+
+
+def _surface(n: int, seed: int, squash=(1.3, 1.0, 0.8)) -> torch.Tensor:
+    gen = torch.Generator().manual_seed(seed)
+    p = torch.randn(n, 3, generator=gen)
+    return (p / p.norm(dim=1, keepdim=True) * torch.tensor(squash)).float()
+
+
+def _problem(n: int = 900, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, sk._Edges]:
+    """Two normalised surfaces and the support the multiscale solve would search."""
+    x = _surface(n, seed) * 0.6
+    gen = torch.Generator().manual_seed(seed + 1)  # a jittered, shuffled copy of x
+    y = (x + 0.01 * torch.randn(n, 3, generator=gen))[torch.randperm(n, generator=gen)]
+    rows = sk._knn(y, [x, x], [12, 2])
+    cols = sk._knn(x, [y], [12])
+    return x, y, sk._support(x, y, rows, cols, COMPILED)
+
+
+@pytest.mark.parametrize("k", [1, 5, 12])
+def test_grid_neighbours_are_the_exact_nearest(k: int) -> None:
+    rng = np.random.default_rng(k)
+    points = _surface(1500, k).numpy()
+    # Queries on, near, far outside and exactly at the points.
+    queries = np.concatenate([
+        points[:200] + rng.normal(scale=0.02, size=(200, 3)),
+        rng.uniform(-3, 3, size=(100, 3)),
+        points[200:250],
+    ]).astype(np.float32)
+    found = kernels.knn(points, *kernels.grid(points), queries, k)
+    assert found.shape == (len(queries), k)
+    dist, _ = cKDTree(points).query(queries, k=k)
+    got = np.linalg.norm(points[found] - queries[:, None], axis=2)
+    np.testing.assert_allclose(got, np.asarray(dist).reshape(len(queries), k), atol=1e-6)
+    assert (np.diff(got, axis=1) >= -1e-7).all()  # nearest first
+    assert (found[-50:, 0] == np.arange(200, 250)).all()
+
+
+def test_grid_neighbours_of_a_tiny_or_flat_set() -> None:
+    flat = np.zeros((7, 3), np.float32)
+    flat[:, 0] = np.arange(7)
+    queries = np.array([[2.2, 0.0, 0.0], [100.0, 5.0, -5.0]], np.float32)
+    found = kernels.knn(flat, *kernels.grid(flat), queries, 12)  # k > points: all of them
+    assert found.shape == (2, 7)
+    assert list(found[0, :3]) == [2, 3, 1]
+    assert found[1, 0] == 6
+    assert sorted(found[0]) == list(range(7))
+
+
+def test_support_is_the_torch_support() -> None:
+    x, y, _ = _problem()
+    rows = sk._knn(y, [x, x], [12, 2])
+    cols = sk._knn(x, [y], [12])
+    compiled = sk._support(x, y, rows, cols, COMPILED)
+    reference = sk._support(x, y, rows, cols, TORCH)
+    for field in dataclasses.fields(reference):
+        name = field.name
+        assert torch.equal(getattr(compiled, name), getattr(reference, name)), name
+
+
+@pytest.mark.parametrize("omega", [1.0, 1.8])
+def test_sparse_solve_matches_the_torch_solve(omega: float) -> None:
+    x, y, edges = _problem()
+    n, m = len(x), len(y)
+    a, b, g = torch.ones(n), torch.full((m,), n / m), torch.zeros(m)
+    epsilons = sk._schedule(0.02, 1e-3, 0.5)
+    config = dataclasses.replace(COMPILED, over_relaxation=omega, iterations=400)
+    f1, g1, it1 = sk._sparse_solve(edges, a, b, g, epsilons, config)
+    f2, g2, it2 = sk._sparse_solve(edges, a, b, g, epsilons, dataclasses.replace(config,
+                                                                                  kernels="torch"))
+    assert it1 == it2 < 400 + 2 * len(epsilons)  # stopped by the tolerance
+    np.testing.assert_allclose(f1.numpy(), f2.numpy(), atol=1e-6)
+    np.testing.assert_allclose(g1.numpy(), g2.numpy(), atol=1e-6)
+    # Solved: the sources' plan rows sum to their masses.
+    rows = torch.zeros(n).index_add_(0, edges.row, ((f1[edges.row] + g1[edges.col]
+                                                     - edges.cost) / 1e-3).exp())
+    assert float((rows - 1).abs().mean()) < 1.5 * config.tolerance
+
+
+def test_assignment_is_the_torch_assignment() -> None:
+    x, y, edges = _problem()
+    n, m = len(x), len(y)
+    f, g, _ = sk._sparse_solve(edges, torch.ones(n), torch.full((m,), n / m), torch.zeros(m),
+                               sk._schedule(0.02, 1e-3, 0.5), TORCH)
+    compiled = sk._sparse_assign(edges, x, y, f, g, COMPILED)
+    reference = sk._sparse_assign(edges, x, y, f, g, TORCH)
+    assert torch.equal(compiled, reference)
+    assert torch.equal(torch.sort(compiled).values, torch.arange(n))
+    # Potentials that make every source want target 0 leave most without a free candidate on
+    # the support: they must fall back to their best free target over all of them.
+    skew = g.clone()
+    skew[0] += 50.0
+    skew[edges.col[edges.row == 0]] += 10.0
+    compiled = sk._sparse_assign(edges, x, y, f, skew, COMPILED)
+    assert torch.equal(compiled, sk._sparse_assign(edges, x, y, f, skew, TORCH))
+    assert torch.equal(torch.sort(compiled).values, torch.arange(n))
+    many_to_one = sk._sparse_assign(edges, x, y, f, g, dataclasses.replace(COMPILED,
+                                                                            one_to_one=False))
+    assert torch.equal(many_to_one, sk._sparse_assign(
+        edges, x, y, f, g, dataclasses.replace(TORCH, one_to_one=False)))
+
+
+def test_match_is_the_same_with_either_kernels() -> None:
+    x = _surface(1500, 3)
+    y = _surface(1500, 4) * 1.1 + 0.05
+    compiled = dataclasses.replace(COMPILED, dense_limit=1000)  # the multiscale path
+    reference = dataclasses.replace(compiled, kernels="torch")
+    cold = sk.match(x, y, compiled)
+    cold_ref = sk.match(x, y, reference)
+    assert torch.equal(cold.index, cold_ref.index)
+    # Warm, reusing the support repriced at moved sources.
+    warm = sk.match(x * 1.01, y, compiled, cold.state)
+    assert warm.state.reused == 1
+    assert torch.equal(warm.index, sk.match(x * 1.01, y, reference, cold_ref.state).index)
+    # More sources than targets: the plain row argmax.
+    assert torch.equal(sk.match(x, y[:1400], compiled).index,
+                       sk.match(x, y[:1400], reference).index)
+
+
+def test_unknown_kernels_are_refused() -> None:
+    with pytest.raises(InputError, match="kernels"):
+        sk.match(_surface(10, 0), _surface(10, 1), sk.SinkhornConfig(kernels="numba"))
