@@ -92,9 +92,9 @@ class BatchedMLP(nn.Module):
             if k < last:
                 if low is not None:
                     x, w, b = x.to(low), w.to(low), b.to(low)
-                x = torch.relu(torch.baddbmm(b, x, w))
+                x = torch.baddbmm(b, x, w).relu_()  # in place: one 5-MB pass less per layer
             else:
-                x = torch.baddbmm(b, x.to(w.dtype), w)
+                x = _narrow_layer(x.to(w.dtype), w, b)
         return x
 
     def extract(self, i: int) -> nn.Sequential:
@@ -109,6 +109,25 @@ class BatchedMLP(nn.Module):
             if k < len(self.weights) - 1:
                 layers.append(nn.ReLU())
         return nn.Sequential(*layers)
+
+
+_MIN_COLUMNS = 16
+
+
+def _narrow_layer(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """b + x w for the 3-wide output layer, on a CPU through zero columns up to 16.
+
+    A CPU GEMM with 3 output columns runs far below the BLAS's speed: on the 2-core AMD machine,
+    (2,500 x 512) @ (512 x 3) took 1.16 ms forward and 2.25 ms for the weight gradient, padded
+    to 16 columns 0.36 and 0.59 ms. The zero columns' outputs are dropped, so the loss and
+    every gradient of ``w`` and ``b`` are those of the 3-column layer.
+    """
+    extra = _MIN_COLUMNS - w.shape[-1]
+    if extra <= 0 or x.device.type != "cpu":
+        return torch.baddbmm(b, x, w)
+    wide = torch.baddbmm(
+        torch.nn.functional.pad(b, (0, extra)), x, torch.nn.functional.pad(w, (0, extra)))
+    return wide[..., : w.shape[-1]]
 
 
 @dataclass(frozen=True)

@@ -85,3 +85,20 @@ def test_bfloat16_hidden_layers_train_as_well_as_float32() -> None:
         losses[name] = train_fixed(model, data, epochs=300, lr=3e-3)
         assert (losses[name] < 0.1 * start).all()
     assert (losses["bf16"] < 1.5 * losses["fp32"] + 2e-3).all()
+
+
+def test_padded_output_layer_has_the_narrow_layers_values_and_gradients() -> None:
+    from img_core.mlp import _narrow_layer
+
+    gen = torch.Generator().manual_seed(5)
+    x = torch.randn(2, 50, 64, generator=gen)
+    w = torch.randn(2, 64, 3, generator=gen, requires_grad=True)
+    b = torch.randn(2, 1, 3, generator=gen, requires_grad=True)
+    padded = _narrow_layer(x, w, b)
+    assert padded.shape == (2, 50, 3)
+    g_w, g_b = torch.autograd.grad(padded.square().sum(), (w, b))
+    plain = torch.baddbmm(b, x, w)
+    p_w, p_b = torch.autograd.grad(plain.square().sum(), (w, b))
+    torch.testing.assert_close(padded, plain, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(g_w, p_w, rtol=1e-5, atol=1e-4)
+    torch.testing.assert_close(g_b, p_b, rtol=1e-5, atol=1e-4)
