@@ -106,12 +106,16 @@ def test_a_turntable_hole_is_spanned_flat_unless_disabled(tmp_path: Path, holed_
     moved = np.linalg.norm(meshes[False] - meshes[True], axis=1) > 1e-9
     assert moved.sum() == filled[False]
     # They lie over the hole (|x|, |y| < 42 mm) or next to it, on the bottom's side of the cube,
-    # around its centre, and the bottom face is closer to the filled mesh. How many sit on the
-    # rim rather than inside depends on R1, which differs between CPUs (float32 or bfloat16
-    # training steps): 5 of 12 inside on a 2-core AMD EPYC, all within a point spacing (5 mm).
+    # around its centre, flatter than R1 left them, and the bottom face's farthest point from
+    # the mesh comes closer. (Where R1 already spans the hole within a millimetre, as on the
+    # AMD machine since dd7e480, the fill's plane can lie a few tenths of a millimetre off the
+    # face, so the mean distance is not a test of it.) How many sit on the rim rather than
+    # inside depends on R1, which differs between CPUs (float32 or bfloat16 training steps):
+    # 5 of 12 inside on a 2-core AMD EPYC, all within a point spacing (5 mm).
     over = meshes[True][moved]
     assert np.abs(over[:, :2]).max() < 52.0 and over[:, 2].max() < -40.0, over[:, 2].max()
     assert (np.abs(over[:, :2]).max(axis=1) < 47.0).mean() > 0.5
     assert np.abs(over[:, :2].mean(axis=0)).max() < 21.0
-    sag = {k: point_to_mesh(bottom, v, f).mean() for k, v in meshes.items()}
+    assert np.ptp(meshes[False][moved][:, 2]) < np.ptp(over[:, 2])
+    sag = {k: point_to_mesh(bottom, v, f).max() for k, v in meshes.items()}
     assert sag[False] < sag[True]
