@@ -1,14 +1,16 @@
-"""Compiled CPU kernels of the sparse Sinkhorn match: support, scaling iterations, assignment.
+"""Compiled CPU kernels of the sparse Sinkhorn match: neighbours, support, iterations, assignment.
 
 ``img_core.sinkhorn`` runs a large problem (global mapping's 2,500 x 2,500 at every step) on a
-sparse support of ~50k pairs. In torch each of the solve's ~25 iterations and the assignment's
+sparse support of ~35k pairs. In torch each of the solve's ~25 iterations and the assignment's
 rounds are a dozen small tensor operations, and their dispatch dominated: on the 2-core AMD
-CPU a cold match took 42-52 ms, of which the support build, the sparse iterations and the
-one-to-one fix-up were 6, 14 and 8 ms. These numba kernels do the same arithmetic as loops over
-the CSR arrays (float32, the same clamps, stopping rule and over-relaxation safeguard, the same
-tie-breaking), so they return the same support and assignment and potentials equal to rounding.
-They run on CPU tensors' numpy views; CUDA problems keep the torch code. The first call in a
-fresh checkout compiles them (a few seconds, cached beside this file).
+CPU a cold match took 48-52 ms (k-NN by scipy 14, support 6, sparse iterations 14, one-to-one
+fix-up 8). These numba kernels do the same arithmetic as loops over the CSR arrays (float32,
+the same clamps, stopping rule and over-relaxation safeguard, the same tie-breaking), so they
+return the same support and assignment and potentials equal to rounding; the k nearest
+neighbours come from an exact grid search. The match then took 23-24 ms (k-NN 9, support 1.7,
+iterations 4.5, fix-up 0.5; the coarse dense solve, 4.7 ms, stays torch). They run on CPU
+tensors' numpy views; CUDA problems keep the torch code. The first call in a fresh checkout
+compiles them (a few seconds, cached beside this file).
 """
 
 from __future__ import annotations
