@@ -14,6 +14,7 @@ from img_core.coarse_map import coarse_mapping
 from img_core.config import STAGES, ImgConfig
 from img_core.errors import InputError
 from img_core.fine.blocks import point_spacing
+from img_core.fine.safeguard import untangle
 from img_core.global_map import global_mapping
 from img_core.holes import fill_holes
 from img_core.metrics import self_intersections
@@ -137,6 +138,18 @@ def keep_final_fill(filled: int, unfilled: int, start: Callable[[], int]) -> boo
     return filled <= unfilled or filled <= start()
 
 
+def hold_back_fill(
+    unfilled: np.ndarray, filled: np.ndarray, faces: np.ndarray
+) -> tuple[np.ndarray, int, int]:
+    """``filled`` (V, 3) with the fill's moves shrunk around every self-intersection that
+    ``unfilled`` lacks (:func:`img_core.fine.safeguard.untangle`). Returns the mesh, the
+    vertices still moved and its self-intersection count, at most ``unfilled``'s."""
+    guarded, held = untangle(unfilled, filled, faces)
+    kept = int((np.abs(guarded - unfilled).max(axis=1) > 0).sum())
+    log.info("hole fill held back at %d vertices where it added self-intersections", held)
+    return guarded, kept, self_intersections(guarded, faces)
+
+
 def generate(
     points: np.ndarray,
     reference: ReferenceMesh | None = None,
@@ -167,13 +180,14 @@ def generate(
 
     def filled(vertices: np.ndarray, last: bool, start: np.ndarray | None):
         fill = fill_holes(vertices, ref.faces, p, spacing, cfg.holes)
-        # The last step's fill is undone when it tangles the mesh beyond both the step's output
-        # and its input (``start``; None: the sphere, which has none), as no step follows to
-        # untangle it. Undoing it whenever it added any cost more than it saved: on the iPhone
-        # scan at 36,002 vertices (seed 3) the fill after fine took 403 self-intersections to
-        # 406 (413 after coarse), and without it the unseen bottom sagged, PM 1.441 mm instead
-        # of 1.238. Undoing earlier fills too lost more than it saved: seed 3's global fill at
-        # 2,562 vertices added some, and without it the fine mesh ended at 1.516 mm, not 1.288.
+        # No step follows the last one's fill to untangle it, so where it tangles the mesh
+        # beyond both the step's output and its input (``start``; None: the sphere, which has
+        # none) it is held back around the pairs it adds (``untangle``: the count ends at most
+        # the unfilled output's) rather than undone. Undone whole, the unseen bottom sagged:
+        # iPhone scan at 36,002 vertices, seed 0 at 4b4132e, 1.295 mm instead of 1.231; seed 3
+        # earlier, 1.441 instead of 1.238. Holding back earlier fills too lost more than it
+        # saved: seed 3's global fill at 2,562 vertices added some, and without it the fine
+        # mesh ended at 1.516 mm, not 1.288.
         # Returns the mesh, the vertices filled, the hole triangles and, where it was counted
         # here, {"self_intersections": n} of the mesh returned (callers need not count again).
         if last and fill.filled.size:
@@ -182,9 +196,8 @@ def generate(
             start_count = (lambda: 0) if start is None else (
                 lambda: self_intersections(start, ref.faces))
             if not keep_final_fill(after, before, start_count):
-                log.info("hole fill undone: it added self-intersections to the final mesh")
-                return (vertices, 0, np.zeros_like(fill.hole_faces),
-                        {"self_intersections": before})
+                guarded, kept, count = hold_back_fill(vertices, fill.vertices, ref.faces)
+                return guarded, kept, fill.hole_faces, {"self_intersections": count}
             return fill.vertices, int(fill.filled.size), fill.hole_faces, \
                 {"self_intersections": after}
         return fill.vertices, int(fill.filled.size), fill.hole_faces, {}

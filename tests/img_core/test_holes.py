@@ -7,11 +7,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from img_core.api import keep_final_fill
+from img_core.api import hold_back_fill, keep_final_fill
 from img_core.errors import InputError
 from img_core.fine.blocks import point_spacing
 from img_core.holes import HoleConfig, fill_holes, flatness, harmonic_fill
-from img_core.metrics import point_to_mesh
+from img_core.metrics import point_to_mesh, self_intersections
 from img_core.reference import geodesic_icosphere
 
 HOLE = 0.7  # the bottom face has no points where |x|, |y| < HOLE (a turntable's contact patch)
@@ -122,3 +122,20 @@ def test_the_last_fill_stays_unless_it_tangles_beyond_the_steps_input_and_output
     assert not keep_final_fill(77, 75, start(70))
     assert not keep_final_fill(1, 0, start(0))  # global as the last step starts from the sphere
     assert asked == [413, 70, 0]
+
+
+def test_a_last_fill_that_tangles_is_held_back_only_where_it_does():
+    v, f = geodesic_icosphere(8)
+    # A "fill" that flattens the cap z > 0.8 onto its plane and pushes one equator vertex
+    # through the sphere's far side: only the second move tangles the mesh.
+    filled = v.copy()
+    cap = v[:, 2] > 0.8
+    filled[cap, 2] = 0.8
+    poke = int(np.argmax(v[:, 0] - np.abs(v[:, 2])))
+    filled[poke] = [-1.5, 0.0, 0.0]
+    assert self_intersections(v, f) == 0 and self_intersections(filled, f) > 0
+    guarded, kept, count = hold_back_fill(v, filled, f)
+    assert count == self_intersections(guarded, f) == 0
+    np.testing.assert_array_equal(guarded[cap], filled[cap])  # the flat cap stays
+    assert np.linalg.norm(guarded[poke] - v[poke]) <= 0.5 * np.linalg.norm(filled[poke] - v[poke])
+    assert kept >= cap.sum()
