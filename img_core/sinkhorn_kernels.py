@@ -120,7 +120,7 @@ def knn(points, lo, dims, offsets, order, cell, queries, k):
                                     best_i[t] = i
                                     if found < k:
                                         found += 1
-                        z += step if step > 0 else 1
+                        z += step  # 1 along the ring, else its two faces 2r apart
             # Every unvisited point lies beyond one of the visited block's inner faces.
             bound = np.inf
             for d in range(3):
@@ -128,9 +128,8 @@ def knn(points, lo, dims, offsets, order, cell, queries, k):
                     bound = min(bound, queries[qi, d] - (lo[d] + cell * (c[d] - r)))
                 if c[d] + r + 1 < dims[d]:
                     bound = min(bound, lo[d] + cell * (c[d] + r + 1) - queries[qi, d])
-            if found == k and (bound == np.inf or best_d[k - 1] <= bound * bound):
-                break
-            if bound == np.inf:  # the block covers the whole grid
+            # Done when the block covers the whole grid or no unvisited point can be nearer.
+            if bound == np.inf or (found == k and best_d[k - 1] <= bound * bound):
                 break
             r += 1
         out[qi, :found] = best_i[:found]
