@@ -9,6 +9,7 @@ from collections.abc import Sequence
 
 from capture.errors import CaptureError
 from img_core.errors import ImgError
+from img_core.runtime import retain_freed_memory
 
 log = logging.getLogger("img_capture")
 
@@ -150,6 +151,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         level=logging.DEBUG if args.verbose else logging.WARNING,
         format="%(levelname)s %(name)s: %(message)s",
     )
+    retain_freed_memory()  # faster training steps; see img_core.runtime
     try:
         return _run(args)
     except (CaptureError, ImgError) as exc:

@@ -37,6 +37,7 @@ from img_core.api import PRECISIONS, generate, precision_name, resolve_device, r
 from img_core.config import STAGES, ImgConfig, scaled_epochs
 from img_core.errors import ImgError, InputError
 from img_core.reference import ReferenceMesh, icosphere_reference
+from img_core.runtime import retain_freed_memory
 
 log = logging.getLogger("img_core.bench")
 
@@ -481,6 +482,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         format="%(asctime)s %(message)s",
         datefmt="%H:%M:%S",
     )
+    retain_freed_memory()  # as img-capture does (img_core.runtime)
     try:
         return _main(args)
     except ImgError as exc:

@@ -32,6 +32,7 @@ from img_core.fine.stage import fine_mapping
 from img_core.metrics import pm_distance, self_intersections
 from img_core.normalize import fit_normalization
 from img_core.reference import icosphere_reference
+from img_core.runtime import retain_freed_memory
 
 
 def _variant(text: str) -> dict[str, object]:
@@ -69,6 +70,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--cache", type=Path, default=None, help="folder of cached R2 meshes")
     args = ap.parse_args(argv)
+    retain_freed_memory()  # as img-capture does (img_core.runtime)
     torch.set_num_threads(args.threads)
     variants = args.variant or [""]
     seeds = [int(s) for s in args.seeds.split(",")]
