@@ -660,6 +660,7 @@ def _neighbours(
     """``_knn``, compiled on CPU (a grid search; the same neighbours up to ties)."""
     if not _compiled(config, points):
         return _knn(points, queries, ks)
+    sinkhorn_kernels.use_threads(torch.get_num_threads())
     pts = _np(points, np.float32)
     grid = sinkhorn_kernels.grid(pts)
     found = [sinkhorn_kernels.knn(pts, *grid, _np(q, np.float32), k)
@@ -686,9 +687,12 @@ def _sparse_solve(
     """``_solve_sparse``, compiled on CPU."""
     if not _compiled(config, a):
         return _solve_sparse(edges, a, b, g, epsilons, config)
+    sinkhorn_kernels.use_threads(torch.get_num_threads())
     f, g, iterations = sinkhorn_kernels.solve(
-        edges.crow.numpy(), edges.col.numpy(), _np(edges.cost, np.float32), _np(a, np.float32),
-        _np(b, np.float32), _np(g, np.float32), np.asarray(epsilons, dtype=np.float64),
+        edges.crow.numpy(), edges.col.numpy(), _np(edges.cost, np.float32),
+        edges.t_crow.numpy(), edges.t_col.numpy(), _np(edges.t_cost, np.float32),
+        _np(a, np.float32), _np(b, np.float32), _np(g, np.float32),
+        np.asarray(epsilons, dtype=np.float64),
         config.stage_iterations, config.iterations, config.tolerance, config.over_relaxation,
     )
     return torch.from_numpy(f), torch.from_numpy(g), int(iterations)

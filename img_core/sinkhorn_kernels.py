@@ -8,9 +8,13 @@ fix-up 8). These numba kernels do the same arithmetic as loops over the CSR arra
 the same clamps, stopping rule and over-relaxation safeguard, the same tie-breaking), so they
 return the same support and assignment and potentials equal to rounding; the k nearest
 neighbours come from an exact grid search. The match then took 23-24 ms (k-NN 9, support 1.7,
-iterations 4.5, fix-up 0.5; the coarse dense solve, 4.7 ms, stays torch). They run on CPU
-tensors' numpy views; CUDA problems keep the torch code. The first call in a fresh checkout
-compiles them (a few seconds, cached beside this file).
+iterations 4.5, fix-up 0.5; the coarse dense solve, 4.7 ms, stays torch). The k-NN queries, the
+kernel's exponentials and its products with a vector run on torch's thread count (numba
+``prange``; K^T u as the transpose's rows, which list each target's sources in the order the
+serial scatter added them, so the sums are the same): a global step's match went from 23 to
+16-19 ms on the 2-core machine, with the same mesh. They run on CPU tensors' numpy views; CUDA
+problems keep the torch code. The first call in a fresh checkout compiles them (a few seconds,
+cached beside this file).
 """
 
 from __future__ import annotations
@@ -23,6 +27,14 @@ _LOW = np.float32(-80.0)  # the torch path's exponent clamp (its exp's fast rang
 _HIGH = np.float32(60.0)
 # IEEE division (inf / NaN as torch gives them, no ZeroDivisionError), cached compilation.
 _jit = nb.njit(cache=True, error_model="numpy")
+# Loops over independent queries or rows, split across numba's threads (the CPU is otherwise
+# idle while a match runs; the wrappers in ``sinkhorn`` set the count to torch's).
+_par = nb.njit(cache=True, error_model="numpy", parallel=True)
+
+
+def use_threads(count: int) -> None:
+    """Run the parallel kernels on ``count`` threads (capped at numba's pool; this thread only)."""
+    nb.set_num_threads(max(1, min(int(count), nb.config.NUMBA_NUM_THREADS)))
 
 
 @_jit
@@ -72,18 +84,32 @@ def _gap(q, start, cell):
     return 0.0
 
 
-@_jit
 def knn(points, lo, dims, offsets, order, cell, queries, k):
     """(Q, k) int64 indices of the k nearest ``points`` of each query, nearest first (exact;
     ties in point order). Searches rings of cells around the query's cell until no unvisited
-    cell can hold a point closer than the k-th found."""
+    cell can hold a point closer than the k-th found. The queries are split into one block per
+    thread (:func:`use_threads`)."""
+    return _knn(points, lo, dims, offsets, order, cell, queries, min(k, points.shape[0]),
+                nb.get_num_threads())
+
+
+@_par
+def _knn(points, lo, dims, offsets, order, cell, queries, k, blocks):
     q_count = queries.shape[0]
-    k = min(k, points.shape[0])
     out = np.empty((q_count, k), np.int64)
+    for blk in nb.prange(blocks):
+        _knn_block(points, lo, dims, offsets, order, cell, queries, k, out,
+                   blk * q_count // blocks, (blk + 1) * q_count // blocks)
+    return out
+
+
+@_jit
+def _knn_block(points, lo, dims, offsets, order, cell, queries, k, out, first, stop):
+    """:func:`knn` of the queries ``first`` to ``stop`` - 1, written into ``out``."""
     best_d = np.empty(k, np.float64)
     best_i = np.empty(k, np.int64)
     c = np.empty(3, np.int64)
-    for qi in range(q_count):
+    for qi in range(first, stop):
         qx, qy, qz = queries[qi, 0], queries[qi, 1], queries[qi, 2]
         for d in range(3):
             c[d] = min(max(int(np.floor((queries[qi, d] - lo[d]) / cell)), 0), dims[d] - 1)
@@ -133,7 +159,6 @@ def knn(points, lo, dims, offsets, order, cell, queries, k):
                 break
             r += 1
         out[qi, :found] = best_i[:found]
-    return out
 
 
 @_jit
@@ -219,32 +244,32 @@ def support(
     return row, col, crow, cost, t_row, t_col, t_crow, t_cost
 
 
-@_jit
+@_par
 def _rows_times(crow, col, kernel, v, out):
-    """out = K v for the CSR kernel."""
-    for i in range(crow.shape[0] - 1):
+    """out = K v for the CSR kernel (each row's terms added in column order)."""
+    for i in nb.prange(crow.shape[0] - 1):
         acc = np.float32(0.0)
         for p in range(crow[i], crow[i + 1]):
             acc += kernel[p] * v[col[p]]
         out[i] = acc
 
 
-@_jit
-def _cols_times(crow, col, kernel, u, out):
-    """out = K^T u for the CSR kernel (each target's terms added in source order)."""
-    out[:] = 0.0
-    for i in range(crow.shape[0] - 1):
-        ui = u[i]
-        for p in range(crow[i], crow[i + 1]):
-            out[col[p]] += kernel[p] * ui
-
-
-@_jit
+@_par
 def _relaxed(new, old, mass, relax):
     """new <- new^relax old^(1 - relax) where mass > 0, else 0 (as the torch path)."""
     rest = np.float32(1.0) - relax
-    for i in range(new.shape[0]):
+    for i in nb.prange(new.shape[0]):
         new[i] = new[i] ** relax * old[i] ** rest if mass[i] > 0 else np.float32(0.0)
+
+
+@_par
+def _exp_kernel(crow, col, cost, f, g, eps, out):
+    """out[p] = exp(clamp((f_i + g_j - cost_p) / eps)) over the CSR pairs (i, j = col[p])."""
+    for i in nb.prange(crow.shape[0] - 1):
+        fi = f[i]
+        for p in range(crow[i], crow[i + 1]):
+            z = (fi + g[col[p]] - cost[p]) / eps
+            out[p] = np.exp(min(max(z, _LOW), _HIGH))
 
 
 @_jit
@@ -261,8 +286,10 @@ def _all_finite(v):
 
 
 @_jit
-def _iterate(crow, col, kernel, a, b, iterations, tolerance, omega):
-    """``sinkhorn._iterate`` for one sparse problem; tolerance < 0: no early stop."""
+def _iterate(crow, col, kernel, t_crow, t_col, t_kernel, a, b, iterations, tolerance, omega):
+    """``sinkhorn._iterate`` for one sparse problem; tolerance < 0: no early stop. ``t_*``: the
+    transposed kernel, whose rows list each target's sources in ascending order, so K^T u adds
+    them in the order the torch path's scatter does."""
     n, m = a.shape[0], b.shape[0]
     u = np.ones(n, np.float32)
     v = np.ones(m, np.float32)
@@ -292,7 +319,7 @@ def _iterate(crow, col, kernel, a, b, iterations, tolerance, omega):
         if relaxing:
             _relaxed(u_new, u, a, relax)
         u = u_new
-        _cols_times(crow, col, kernel, u, ktu)
+        _rows_times(t_crow, t_col, t_kernel, u, ktu)
         v_new = b / np.maximum(ktu, _TINY)
         if relaxing:
             _relaxed(v_new, v, b, relax)
@@ -307,12 +334,14 @@ def _iterate(crow, col, kernel, a, b, iterations, tolerance, omega):
 
 
 @_jit
-def solve(crow, col, cost, a, b, g, epsilons, stage_iterations, iterations, tolerance, omega):
+def solve(crow, col, cost, t_crow, t_col, t_cost, a, b, g, epsilons, stage_iterations,
+          iterations, tolerance, omega):
     """``sinkhorn._solve_sparse`` on CSR arrays: balanced Sinkhorn restricted to the support.
 
     Args:
-        crow (N + 1,), col (E,) int64, cost (E,) float32: the support; a (N,), b (M,) float32
-        masses; g (M,) float32 initial target potential; epsilons (S,) float64 stages.
+        crow (N + 1,), col (E,) int64, cost (E,) float32: the support; t_crow (M + 1,),
+        t_col (E,), t_cost (E,): its transpose; a (N,), b (M,) float32 masses; g (M,) float32
+        initial target potential; epsilons (S,) float64 stages.
 
     Returns:
         f (N,), g (M,) float32 potentials and the iterations run.
@@ -326,18 +355,16 @@ def solve(crow, col, cost, a, b, g, epsilons, stage_iterations, iterations, tole
             best = max(best, g[col[p]] - cost[p])
         f[i] = -best
     kernel = np.empty(cost.shape[0], np.float32)
+    t_kernel = np.empty(cost.shape[0], np.float32)
     total = 0
     stages = epsilons.shape[0]
     for s in range(stages):
         eps = np.float32(epsilons[s])
         last = s == stages - 1
-        for i in range(n):
-            fi = f[i]
-            for p in range(crow[i], crow[i + 1]):
-                z = (fi + g[col[p]] - cost[p]) / eps
-                kernel[p] = np.exp(min(max(z, _LOW), _HIGH))
+        _exp_kernel(crow, col, cost, f, g, eps, kernel)
+        _exp_kernel(t_crow, t_col, t_cost, g, f, eps, t_kernel)  # the same entries, transposed
         u, v, done = _iterate(
-            crow, col, kernel, a, b,
+            crow, col, kernel, t_crow, t_col, t_kernel, a, b,
             iterations if last else stage_iterations,
             tolerance if last else -1.0,
             omega if last else 1.0,

@@ -93,6 +93,29 @@ def test_sparse_solve_matches_the_torch_solve(omega: float) -> None:
     assert float((rows - 1).abs().mean()) < 1.5 * config.tolerance
 
 
+def test_threaded_kernels_give_the_serial_results_bit_for_bit() -> None:
+    """The parallel loops split independent rows and queries, so the thread count changes no
+    value: the same neighbours and the same potentials, hence the same match and mesh."""
+    x, y, edges = _problem()
+    pts, queries = y.numpy(), x.numpy()
+    n, m = len(x), len(y)
+    args = (edges, torch.ones(n), torch.full((m,), n / m), torch.zeros(m),
+            sk._schedule(0.02, 1e-3, 0.5), COMPILED)
+    results, before = [], torch.get_num_threads()
+    try:
+        for threads in (1, 2):  # the wrappers run the kernels on torch's thread count
+            torch.set_num_threads(threads)
+            kernels.use_threads(threads)
+            results.append((kernels.knn(pts, *kernels.grid(pts), queries, 12),
+                            *sk._sparse_solve(*args)[:2]))
+    finally:
+        torch.set_num_threads(before)
+        kernels.use_threads(before)
+    (nn1, f1, g1), (nn2, f2, g2) = results
+    assert np.array_equal(nn1, nn2)
+    assert torch.equal(f1, f2) and torch.equal(g1, g2)
+
+
 def test_assignment_is_the_torch_assignment() -> None:
     x, y, edges = _problem()
     n, m = len(x), len(y)
