@@ -5,7 +5,7 @@ of 25 MB in coarse mapping, 5 MB in global mapping. glibc serves blocks above it
 threshold with fresh ``mmap`` pages and returns them to the kernel when freed, and trims the
 top of its heap whenever more than twice that threshold lies free there, so each step touches
 new zero pages: one page fault per 4 KiB written. On the 2-core AMD machine the ReLU backward
-of a coarse step (four writes of 25 MB) took 10 ms a call instead of 2.2, and the batched
+of a coarse step (four writes of 25 MB) took 10 ms a call instead of 1.9-5, and the batched
 matmuls 21-23 ms instead of 16-18. :func:`retain_freed_memory` raises both thresholds so that
 freed blocks are reused in place; measured in docs/benchmark.md.
 

@@ -12,9 +12,9 @@ iterations 4.5, fix-up 0.5; the coarse dense solve, 4.7 ms, stays torch). The k-
 kernel's exponentials and its products with a vector run on torch's thread count (numba
 ``prange``; K^T u as the transpose's rows, which list each target's sources in the order the
 serial scatter added them, so the sums are the same): a global step's match went from 23 to
-16-19 ms on the 2-core machine, with the same mesh. They run on CPU tensors' numpy views; CUDA
-problems keep the torch code. The first call in a fresh checkout compiles them (a few seconds,
-cached beside this file).
+16-21 ms on the 2-core machine, with the same mesh (the threaded iterations gained little).
+They run on CPU tensors' numpy views; CUDA problems keep the torch code. The first call in a
+fresh checkout compiles them (a few seconds, cached beside this file).
 """
 
 from __future__ import annotations
