@@ -46,10 +46,11 @@ cost of the one-to-one match 1.002-1.033 x the exact Euclidean assignment):
   silently became the greedy nearest-free-target assignment, computed densely: 20 s of a 37-s
   global stage. With the check, 2,562 vertices, 5 seeds: global mapping 23 s instead of 37-42,
   the same PM on the clean shapes within their spread, the iPhone scan 1.30 -> 1.21 mm.
-* On a CPU the multiscale problem's support (exact k nearest neighbours by a grid search), its
-  sparse iterations and the assignment are compiled loops (``img_core.sinkhorn_kernels``,
-  ``SinkhornConfig.kernels``): the same arithmetic as the torch code, which CUDA keeps, with
-  the dispatch of a few hundred small tensor operations gone.
+* On a CPU the multiscale problem's cells, its coarse dense solve, its support (exact k
+  nearest neighbours by a grid search), its sparse iterations and the assignment are compiled
+  loops (``img_core.sinkhorn_kernels``, ``SinkhornConfig.kernels``): the same arithmetic as
+  the torch code, which CUDA keeps, to float32 rounding, with the dispatch of a few hundred
+  small tensor operations gone.
 * The match is the row argmax of the plan, then, when N <= M, a greedy fix-up makes it
   one-to-one: a target claimed by several sources keeps the one with the largest plan entry and
   the others take their best free target, repeated until no target is claimed twice (costs
@@ -114,8 +115,9 @@ class SinkhornConfig:
     at the new positions) this many times in a row before it is rebuilt; 0: rebuild every time.
     The support (coarse plan and k-NN queries) is ~3/4 of a warm solve."""
     kernels: str = "auto"
-    """Multiscale problems on a CPU: ``auto`` builds the sparse support, runs its Sinkhorn
-    iterations and the one-to-one assignment as compiled loops (``img_core.sinkhorn_kernels``);
+    """Multiscale problems on a CPU: ``auto`` runs the cells, the coarse solve, the sparse
+    support, its Sinkhorn iterations and the one-to-one assignment as compiled loops
+    (``img_core.sinkhorn_kernels``);
     ``torch``: as torch operations, which CUDA problems always use. The same support and
     arithmetic: the matches agree up to float32 rounding."""
 
@@ -518,6 +520,43 @@ def _cluster(points: torch.Tensor, cell: float) -> tuple[torch.Tensor, torch.Ten
     return sums / counts[:, None], counts, label
 
 
+def _cells(points: torch.Tensor, config: SinkhornConfig) -> tuple[
+        torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``_cluster`` at ``config.coarse_cell``, compiled on CPU (the same cells and labels)."""
+    if not _compiled(config, points):
+        return _cluster(points, config.coarse_cell)
+    centroids, counts, label = sinkhorn_kernels.cells(_np(points, np.float32), config.coarse_cell)
+    return torch.from_numpy(centroids), torch.from_numpy(counts), torch.from_numpy(label)
+
+
+def _coarse_solve(
+    xc: torch.Tensor, yc: torch.Tensor, ax: torch.Tensor, by: torch.Tensor,
+    epsilons: list[float], config: SinkhornConfig,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Dense Sinkhorn between the cell centroids xc (Cx, 3), yc (Cy, 3) with masses ax, by.
+
+    Returns g (Cy,), the iterations, and under the plan at the last epsilon each source cell's
+    barycentre (Cx, 3) and each target cell's preimage (Cy, 3). On a CPU a compiled kernel
+    (``SinkhornConfig.kernels``): ~300 x 300 cells and ~19 iterations were ~400 tensor
+    operations, 5.3 ms of a 16-21 ms global-step match.
+    """
+    if _compiled(config, xc):
+        _, gc, iterations, to_y, from_x = sinkhorn_kernels.dense_solve(
+            _np(xc, np.float32), _np(yc, np.float32), _np(ax, np.float32), _np(by, np.float32),
+            np.asarray(epsilons, dtype=np.float64), config.stage_iterations,
+            config.iterations, config.tolerance, config.over_relaxation,
+        )
+        return (torch.from_numpy(gc), int(iterations), torch.from_numpy(to_y),
+                torch.from_numpy(from_x))
+    mx = torch.ones((1, xc.shape[0]), dtype=torch.bool, device=xc.device)
+    my = torch.ones((1, yc.shape[0]), dtype=torch.bool, device=xc.device)
+    fc, gc, iterations = _solve(xc[None], yc[None], mx, my, torch.zeros_like(by)[None], epsilons,
+                                config, masses=(ax[None], by[None]))
+    plan = _kernel(xc[None], yc[None], fc, gc, epsilons[-1], None)[0]  # (Cx, Cy)
+    return (gc[0], iterations, plan @ yc / plan.sum(1, keepdim=True),
+            plan.T @ xc / plan.sum(0)[:, None])
+
+
 def _multiscale(
     x: torch.Tensor, y: torch.Tensor, g0: torch.Tensor | None, config: SinkhornConfig
 ) -> tuple[_Edges, torch.Tensor, torch.Tensor, int]:
@@ -531,19 +570,15 @@ def _multiscale(
         support edges, f (N,), g (M,), iterations (coarse + sparse).
     """
     n, m = x.shape[0], y.shape[0]
-    xc, ax, lx = _cluster(x, config.coarse_cell)
-    yc, by, ly = _cluster(y, config.coarse_cell)
+    xc, ax, lx = _cells(x, config)
+    yc, by, ly = _cells(y, config)
     by = by * (n / m)
-    mx = torch.ones((1, xc.shape[0]), dtype=torch.bool, device=x.device)
-    my = torch.ones((1, yc.shape[0]), dtype=torch.bool, device=x.device)
     coarse_eps = max(config.coarse_epsilon, config.epsilon)
     coarse = _schedule(config.epsilon_start, coarse_eps, config.scaling)
-    fc, gc, it_coarse = _solve(xc[None], yc[None], mx, my, torch.zeros_like(by)[None], coarse,
-                               config, masses=(ax[None], by[None]))
-    plan = _kernel(xc[None], yc[None], fc, gc, coarse_eps, None)[0]  # (Cx, Cy)
+    # Where each source cell goes (Cx, 3) and each target cell comes from (Cy, 3) under the plan.
+    gc, it_coarse, to_yc, from_x = _coarse_solve(xc, yc, ax, by, coarse, config)
     # Each point moves with its cell: the cell's plan barycentre minus its centroid.
-    to_y = x + (plan @ yc / plan.sum(1, keepdim=True) - xc)[lx]
-    from_x = plan.T @ xc / plan.sum(0)[:, None]  # (Cy, 3) where each target cell comes from
+    to_y = x + (to_yc - xc)[lx]
     to_x = y + (from_x - yc)[ly]
     k, near = config.neighbours, config.near_neighbours
     edges = _support(x, y, _neighbours(y, [to_y, x], [k, near], config),
@@ -552,7 +587,7 @@ def _multiscale(
     b = torch.full((m,), n / m, device=x.device)
     if g0 is None:
         # First-order extension of the coarse potential: grad g(y) = 2 (y - preimage of y).
-        g = gc[0, ly] + 2.0 * ((y - yc[ly]) * (yc - from_x)[ly]).sum(1)
+        g = gc[ly] + 2.0 * ((y - yc[ly]) * (yc - from_x)[ly]).sum(1)
         fine = _schedule(coarse_eps * config.scaling, config.epsilon, config.scaling)
     else:
         fine, g = [config.epsilon], g0
@@ -694,6 +729,7 @@ def _sparse_solve(
         _np(a, np.float32), _np(b, np.float32), _np(g, np.float32),
         np.asarray(epsilons, dtype=np.float64),
         config.stage_iterations, config.iterations, config.tolerance, config.over_relaxation,
+        torch.get_num_threads(),
     )
     return torch.from_numpy(f), torch.from_numpy(g), int(iterations)
 

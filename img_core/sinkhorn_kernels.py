@@ -1,4 +1,5 @@
-"""Compiled CPU kernels of the sparse Sinkhorn match: neighbours, support, iterations, assignment.
+"""Compiled CPU kernels of the multiscale Sinkhorn match: cells, coarse solve, neighbours,
+support, sparse iterations, assignment.
 
 ``img_core.sinkhorn`` runs a large problem (global mapping's 2,500 x 2,500 at every step) on a
 sparse support of ~35k pairs. In torch each of the solve's ~25 iterations and the assignment's
@@ -13,6 +14,11 @@ kernel's exponentials and its products with a vector run on torch's thread count
 ``prange``; K^T u as the transpose's rows, which list each target's sources in the order the
 serial scatter added them, so the sums are the same): a global step's match went from 23 to
 16-21 ms on the 2-core machine, with the same mesh (the threaded iterations gained little).
+Then the coarse dense solve between cell centroids (~300 x 300, ~19 iterations: 4.8-6.4 ms of
+torch operations, 1.4-1.6 ms here), the cells themselves (0.35 -> 0.2 ms) and every kernel
+exponential moved here, the exponentials from numba's scalar libm call (3.5 ns a value) to a
+vectorised polynomial (1 ns, within 2 ulp): the match took 13.7-14.6 ms against 17.3-19.2 ms.
+From there on the kernels agree with the torch path to float32 rounding, not bit for bit.
 They run on CPU tensors' numpy views; CUDA problems keep the torch code. The first call in a
 fresh checkout compiles them (a few seconds, cached beside this file).
 """
@@ -25,6 +31,9 @@ import numpy as np
 _TINY = np.float32(np.finfo(np.float32).tiny)
 _LOW = np.float32(-80.0)  # the torch path's exponent clamp (its exp's fast range)
 _HIGH = np.float32(60.0)
+_LOG2E = np.float32(1.4426950408889634)
+_LN2_HI = np.float32(0.693359375)  # ln 2 in two parts (Cody-Waite): k ln2_hi is exact
+_LN2_LO = np.float32(-2.12194440e-4)
 # IEEE division (inf / NaN as torch gives them, no ZeroDivisionError), cached compilation.
 _jit = nb.njit(cache=True, error_model="numpy")
 # Loops over independent queries or rows, split across numba's threads (the CPU is otherwise
@@ -162,6 +171,43 @@ def _knn_block(points, lo, dims, offsets, order, cell, queries, k, out, first, s
 
 
 @_jit
+def cells(points: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``sinkhorn._cluster``: centroids (C, 3) float32, point counts (C,) float32 and cell label
+    (P,) int64 of the occupied cubic cells of size ``cell``, labelled in the order of their
+    (x, y, z) keys as torch.unique numbers them."""
+    p = points.shape[0]
+    size = np.float32(cell)
+    index = np.empty((p, 3), np.int64)
+    for i in range(p):
+        for d in range(3):
+            index[i, d] = np.int64(np.floor(points[i, d] / size))
+    for d in range(3):
+        index[:, d] -= index[:, d].min()
+    span = index.max() + 1
+    keys = (index[:, 0] * span + index[:, 1]) * span + index[:, 2]
+    order = np.argsort(keys, kind="mergesort")
+    label = np.empty(p, np.int64)
+    count = -1
+    last = -1
+    for q in range(p):
+        k = keys[order[q]]
+        if k != last:
+            count += 1
+            last = k
+        label[order[q]] = count
+    counts = np.zeros(count + 1, np.float32)
+    sums = np.zeros((count + 1, 3), np.float32)
+    for i in range(p):
+        counts[label[i]] += np.float32(1.0)
+        for d in range(3):
+            sums[label[i], d] += points[i, d]
+    for c in range(count + 1):
+        for d in range(3):
+            sums[c, d] /= counts[c]
+    return sums, counts, label
+
+
+@_jit
 def support(
     rows: np.ndarray, cols: np.ndarray, x: np.ndarray, y: np.ndarray
 ) -> tuple[np.ndarray, ...]:
@@ -254,6 +300,46 @@ def _rows_times(crow, col, kernel, v, out):
         out[i] = acc
 
 
+# The dense solve's loops run over rows of 2-D views (numba then drops the index checks that
+# stop vectorisation: 40-60 -> 7-9 us for a 280 x 300 product) on one thread (a few hundred
+# rows: a parallel region's start-up would cost more than it saves). Its sums are reassociated
+# so that they vectorise: the dense coarse solve agrees with the torch path to rounding only.
+@nb.njit(cache=True, error_model="numpy", fastmath={"reassoc", "contract"})
+def _dense_rows_times(kernel, v, out):
+    """out = K v for a dense row-major (len(out), len(v)) kernel, flattened."""
+    k = kernel.reshape((out.shape[0], v.shape[0]))
+    for i in range(k.shape[0]):
+        row = k[i]
+        acc = np.float32(0.0)
+        for j in range(row.shape[0]):
+            acc += row[j] * v[j]
+        out[i] = acc
+
+
+@_jit
+def _dense_cols_times(kernel, u, out):
+    """out = K^T u for a dense row-major (len(u), len(out)) kernel, flattened (rows in order)."""
+    k = kernel.reshape((u.shape[0], out.shape[0]))
+    out[:] = 0.0
+    for i in range(k.shape[0]):
+        row = k[i]
+        ui = u[i]
+        for j in range(row.shape[0]):
+            out[j] += row[j] * ui
+
+
+@_jit
+def _times(crow, col, kernel, v, out, transposed):
+    """out = K v (``transposed``: K^T v) for a CSR kernel, or, when ``crow`` is empty, for the
+    dense row-major kernel of a dense problem (``kernel`` is then the same in both directions)."""
+    if crow.shape[0] > 0:
+        _rows_times(crow, col, kernel, v, out)
+    elif transposed:
+        _dense_cols_times(kernel, v, out)
+    else:
+        _dense_rows_times(kernel, v, out)
+
+
 @_par
 def _relaxed(new, old, mass, relax):
     """new <- new^relax old^(1 - relax) where mass > 0, else 0 (as the torch path)."""
@@ -262,14 +348,57 @@ def _relaxed(new, old, mass, relax):
         new[i] = new[i] ** relax * old[i] ** rest if mass[i] > 0 else np.float32(0.0)
 
 
+@_jit
+def _exp_clamped(z, bits):
+    """z <- exp(clamp(z, -80, 60)) in place for a float32 vector, within 2 ulp; ``bits``: int32
+    scratch of its length.
+
+    numba's np.exp is a scalar libm call (3.5 ns a value here); this splits off 2^k, takes a
+    degree-7 Taylor polynomial of e^r on |r| <= ln2 / 2 and builds 2^k from its exponent bits,
+    all of which vectorises (1 ns)."""
+    for q in range(z.shape[0]):
+        x = min(max(z[q], _LOW), _HIGH)
+        k = np.floor(x * _LOG2E + np.float32(0.5))
+        r = (x - k * _LN2_HI) - k * _LN2_LO
+        p = np.float32(1.0 / 5040.0)
+        p = p * r + np.float32(1.0 / 720.0)
+        p = p * r + np.float32(1.0 / 120.0)
+        p = p * r + np.float32(1.0 / 24.0)
+        p = p * r + np.float32(1.0 / 6.0)
+        p = p * r + np.float32(0.5)
+        p = p * r + np.float32(1.0)
+        z[q] = p * r + np.float32(1.0)
+        bits[q] = (np.int32(k) + np.int32(127)) << np.int32(23)  # 2^k, k in [-116, 87]
+    scale = bits.view(np.float32)
+    for q in range(z.shape[0]):
+        z[q] *= scale[q]
+
+
 @_par
-def _exp_kernel(crow, col, cost, f, g, eps, out):
-    """out[p] = exp(clamp((f_i + g_j - cost_p) / eps)) over the CSR pairs (i, j = col[p])."""
+def _exp_kernel(crow, col, cost, f, g, eps, out, bits, blocks):
+    """out[p] = exp(clamp((f_i + g_j - cost_p) / eps)) over the CSR pairs (i, j = col[p]);
+    the exponentials in ``blocks`` ranges."""
     for i in nb.prange(crow.shape[0] - 1):
         fi = f[i]
         for p in range(crow[i], crow[i + 1]):
-            z = (fi + g[col[p]] - cost[p]) / eps
-            out[p] = np.exp(min(max(z, _LOW), _HIGH))
+            out[p] = (fi + g[col[p]] - cost[p]) / eps
+    e = out.shape[0]
+    for blk in nb.prange(blocks):
+        lo, hi = blk * e // blocks, (blk + 1) * e // blocks
+        _exp_clamped(out[lo:hi], bits[lo:hi])
+
+
+@_jit
+def _dense_exp_kernel(cost, f, g, eps, out, bits):
+    """out[i, j] = exp(clamp((f_i + g_j - cost_ij) / eps)) over a dense row-major kernel."""
+    n, m = f.shape[0], g.shape[0]
+    c2 = cost.reshape((n, m))
+    o2 = out.reshape((n, m))
+    for i in range(n):
+        c_row, o_row, fi = c2[i], o2[i], f[i]
+        for j in range(m):
+            o_row[j] = (fi + g[j] - c_row[j]) / eps
+    _exp_clamped(out, bits)
 
 
 @_jit
@@ -289,7 +418,8 @@ def _all_finite(v):
 def _iterate(crow, col, kernel, t_crow, t_col, t_kernel, a, b, iterations, tolerance, omega):
     """``sinkhorn._iterate`` for one sparse problem; tolerance < 0: no early stop. ``t_*``: the
     transposed kernel, whose rows list each target's sources in ascending order, so K^T u adds
-    them in the order the torch path's scatter does."""
+    them in the order the torch path's scatter does. Empty ``crow`` and ``t_crow``: ``kernel``
+    is a dense problem's row-major kernel (see :func:`_times`)."""
     n, m = a.shape[0], b.shape[0]
     u = np.ones(n, np.float32)
     v = np.ones(m, np.float32)
@@ -301,7 +431,7 @@ def _iterate(crow, col, kernel, t_crow, t_col, t_kernel, a, b, iterations, toler
     relaxing = False
     done = 0
     for it in range(iterations):
-        _rows_times(crow, col, kernel, v, kv)
+        _times(crow, col, kernel, v, kv, False)
         if tolerance >= 0 and it > 0:
             err = _marginal_error(u, kv, a, a_sum)
             if relaxing and not np.isfinite(err):
@@ -309,7 +439,7 @@ def _iterate(crow, col, kernel, t_crow, t_col, t_kernel, a, b, iterations, toler
                 u[:] = safe_u
                 v[:] = safe_v
                 relax = np.float32(1.0)
-                _rows_times(crow, col, kernel, v, kv)
+                _times(crow, col, kernel, v, kv, False)
                 err = _marginal_error(u, kv, a, a_sum)
             if err < tolerance:
                 break
@@ -319,7 +449,7 @@ def _iterate(crow, col, kernel, t_crow, t_col, t_kernel, a, b, iterations, toler
         if relaxing:
             _relaxed(u_new, u, a, relax)
         u = u_new
-        _rows_times(t_crow, t_col, t_kernel, u, ktu)
+        _times(t_crow, t_col, t_kernel, u, ktu, True)
         v_new = b / np.maximum(ktu, _TINY)
         if relaxing:
             _relaxed(v_new, v, b, relax)
@@ -334,14 +464,29 @@ def _iterate(crow, col, kernel, t_crow, t_col, t_kernel, a, b, iterations, toler
 
 
 @_jit
+def _stage(crow, col, kernel, t_crow, t_col, t_kernel, a, b, f, g, eps, last, stage_iterations,
+           iterations, tolerance, omega):
+    """One epsilon stage on the kernel of potentials f, g: ``stage_iterations`` plain
+    iterations, or for the ``last`` stage up to ``iterations`` over-relaxed ones stopped at
+    ``tolerance``; returns the potentials with the scalings absorbed and the iterations run."""
+    u, v, done = _iterate(
+        crow, col, kernel, t_crow, t_col, t_kernel, a, b,
+        iterations if last else stage_iterations,
+        tolerance if last else -1.0,
+        omega if last else 1.0,
+    )
+    return f + eps * np.log(np.maximum(u, _TINY)), g + eps * np.log(np.maximum(v, _TINY)), done
+
+
+@_jit
 def solve(crow, col, cost, t_crow, t_col, t_cost, a, b, g, epsilons, stage_iterations,
-          iterations, tolerance, omega):
+          iterations, tolerance, omega, blocks):
     """``sinkhorn._solve_sparse`` on CSR arrays: balanced Sinkhorn restricted to the support.
 
     Args:
         crow (N + 1,), col (E,) int64, cost (E,) float32: the support; t_crow (M + 1,),
         t_col (E,), t_cost (E,): its transpose; a (N,), b (M,) float32 masses; g (M,) float32
-        initial target potential; epsilons (S,) float64 stages.
+        initial target potential; epsilons (S,) float64 stages; blocks: the thread count.
 
     Returns:
         f (N,), g (M,) float32 potentials and the iterations run.
@@ -356,23 +501,75 @@ def solve(crow, col, cost, t_crow, t_col, t_cost, a, b, g, epsilons, stage_itera
         f[i] = -best
     kernel = np.empty(cost.shape[0], np.float32)
     t_kernel = np.empty(cost.shape[0], np.float32)
+    bits = np.empty(cost.shape[0], np.int32)
     total = 0
     stages = epsilons.shape[0]
     for s in range(stages):
         eps = np.float32(epsilons[s])
-        last = s == stages - 1
-        _exp_kernel(crow, col, cost, f, g, eps, kernel)
-        _exp_kernel(t_crow, t_col, t_cost, g, f, eps, t_kernel)  # the same entries, transposed
-        u, v, done = _iterate(
-            crow, col, kernel, t_crow, t_col, t_kernel, a, b,
-            iterations if last else stage_iterations,
-            tolerance if last else -1.0,
-            omega if last else 1.0,
-        )
+        _exp_kernel(crow, col, cost, f, g, eps, kernel, bits, blocks)
+        _exp_kernel(t_crow, t_col, t_cost, g, f, eps, t_kernel, bits, blocks)  # transposed
+        f, g, done = _stage(crow, col, kernel, t_crow, t_col, t_kernel, a, b, f, g, eps,
+                            s == stages - 1, stage_iterations, iterations, tolerance, omega)
         total += done
-        f = f + eps * np.log(np.maximum(u, _TINY))
-        g = g + eps * np.log(np.maximum(v, _TINY))
     return f, g, total
+
+
+@_jit
+def dense_solve(x, y, a, b, epsilons, stage_iterations, iterations, tolerance, omega):
+    """``sinkhorn._solve`` for one small unpadded problem from g = 0 (the multiscale solve's
+    coarse problem between cell centroids), then the plan's barycentres.
+
+    Args:
+        x (N, 3), y (M, 3) float32 points; a (N,), b (M,) float32 masses of equal totals;
+        epsilons (S,) float64 stages; the rest as :func:`solve`.
+
+    Returns:
+        f (N,), g (M,) float32 potentials, the iterations run, and, under the plan at the last
+        epsilon, where each source goes (N, 3) and where each target comes from (M, 3).
+    """
+    n, m = x.shape[0], y.shape[0]
+    cost = np.empty(n * m, np.float32)
+    f = np.empty(n, np.float32)
+    g = np.zeros(m, np.float32)
+    for i in range(n):
+        best = np.inf
+        for j in range(m):
+            d0 = x[i, 0] - y[j, 0]
+            d1 = x[i, 1] - y[j, 1]
+            d2 = x[i, 2] - y[j, 2]
+            c = d0 * d0 + d1 * d1 + d2 * d2
+            cost[i * m + j] = c
+            best = min(best, c)
+        f[i] = best  # the hard c-transform of g = 0: every kernel row peaks at exp(0)
+    kernel = np.empty(n * m, np.float32)
+    bits = np.empty(n * m, np.int32)
+    none = np.empty(0, np.int64)
+    total = 0
+    stages = epsilons.shape[0]
+    for s in range(stages):
+        eps = np.float32(epsilons[s])
+        _dense_exp_kernel(cost, f, g, eps, kernel, bits)
+        f, g, done = _stage(none, none, kernel, none, none, kernel, a, b, f, g, eps,
+                            s == stages - 1, stage_iterations, iterations, tolerance, omega)
+        total += done
+    _dense_exp_kernel(cost, f, g, np.float32(epsilons[stages - 1]), kernel, bits)
+    plan = kernel.reshape((n, m))
+    to_y = np.zeros((n, 3), np.float32)
+    from_x = np.zeros((m, 3), np.float32)
+    col_mass = np.zeros(m, np.float32)
+    for i in range(n):
+        row = plan[i]
+        mass = np.float32(0.0)
+        for j in range(m):
+            mass += row[j]
+            col_mass[j] += row[j]
+            for d in range(3):
+                to_y[i, d] += row[j] * y[j, d]
+                from_x[j, d] += row[j] * x[i, d]
+        to_y[i] /= mass
+    for j in range(m):
+        from_x[j] /= col_mass[j]
+    return f, g, total, to_y, from_x
 
 
 @_jit

@@ -93,6 +93,48 @@ def test_sparse_solve_matches_the_torch_solve(omega: float) -> None:
     assert float((rows - 1).abs().mean()) < 1.5 * config.tolerance
 
 
+def test_compiled_exponential_is_within_two_ulp_and_clamped() -> None:
+    z = np.concatenate([np.linspace(-80, 60, 400_001), [-1e4, -87.5, -80.0, 0.0, 60.0, 1e4],
+                        np.random.default_rng(0).normal(0, 10, 10_000)]).astype(np.float32)
+    exact = np.exp(np.clip(z.astype(np.float64), -80, 60))
+    out = z.copy()
+    kernels._exp_clamped(out, np.empty(len(z), np.int32))
+    ulp = np.abs(out.astype(np.float64) - exact) / exact / 2.0**-24
+    assert ulp.max() <= 2.0
+    assert np.all(np.isfinite(out)) and out.min() > 0
+
+
+@pytest.mark.parametrize("cells", [(40, 55), (290, 310)])
+def test_dense_coarse_solve_matches_the_torch_solve(cells: tuple[int, int]) -> None:
+    """The multiscale solve's problem between cell centroids, both ways: the same iterations,
+    potentials and plan barycentres up to float32 rounding."""
+    gen = torch.Generator().manual_seed(cells[0])
+    xc, yc = _surface(cells[0], 5) * 0.7, _surface(cells[1], 6) * 0.75 + 0.05
+    ax = torch.randint(1, 12, (cells[0],), generator=gen).float()
+    by = torch.randint(1, 12, (cells[1],), generator=gen).float()
+    by = by * ax.sum() / by.sum()
+    epsilons = sk._schedule(COMPILED.epsilon_start, COMPILED.coarse_epsilon, COMPILED.scaling)
+    g1, it1, to1, from1 = sk._coarse_solve(xc, yc, ax, by, epsilons, COMPILED)
+    g2, it2, to2, from2 = sk._coarse_solve(xc, yc, ax, by, epsilons, TORCH)
+    assert it1 == it2
+    np.testing.assert_allclose(g1.numpy(), g2.numpy(), atol=1e-6)
+    np.testing.assert_allclose(to1.numpy(), to2.numpy(), atol=2e-6)
+    np.testing.assert_allclose(from1.numpy(), from2.numpy(), atol=2e-6)
+    # Barycentres are convex combinations of the other set's points.
+    assert bool((to1 >= yc.amin(0) - 1e-6).all() and (to1 <= yc.amax(0) + 1e-6).all())
+    assert bool((from1 >= xc.amin(0) - 1e-6).all() and (from1 <= xc.amax(0) + 1e-6).all())
+
+
+def test_compiled_cells_are_the_torch_cells() -> None:
+    x = _surface(2500, 7) * 0.9
+    for cell in (0.15, 0.05):
+        config = dataclasses.replace(COMPILED, coarse_cell=cell)
+        compiled = sk._cells(x, config)
+        reference = sk._cells(x, dataclasses.replace(config, kernels="torch"))
+        assert torch.equal(compiled[2], reference[2]) and torch.equal(compiled[1], reference[1])
+        np.testing.assert_allclose(compiled[0].numpy(), reference[0].numpy(), atol=1e-6)
+
+
 def test_threaded_kernels_give_the_serial_results_bit_for_bit() -> None:
     """The parallel loops split independent rows and queries, so the thread count changes no
     value: the same neighbours and the same potentials, hence the same match and mesh."""
