@@ -18,6 +18,8 @@ Then the coarse dense solve between cell centroids (~300 x 300, ~19 iterations: 
 torch operations, 1.4-1.6 ms here), the cells themselves (0.35 -> 0.2 ms) and every kernel
 exponential moved here, the exponentials from numba's scalar libm call (3.5 ns a value) to a
 vectorised polynomial (1 ns, within 2 ulp): the match took 13.7-14.6 ms against 17.3-19.2 ms.
+The over-relaxed iterations' powers new^w old^(1 - w) then went the same way (exp of a
+vectorised log: ~10 us for 2,500 values against ~90 us of scalar powf, 26 calls a match).
 From there on the kernels agree with the torch path to float32 rounding, not bit for bit.
 They run on CPU tensors' numpy views; CUDA problems keep the torch code. The first call in a
 fresh checkout compiles them (a few seconds, cached beside this file).
@@ -34,6 +36,8 @@ _HIGH = np.float32(60.0)
 _LOG2E = np.float32(1.4426950408889634)
 _LN2_HI = np.float32(0.693359375)  # ln 2 in two parts (Cody-Waite): k ln2_hi is exact
 _LN2_LO = np.float32(-2.12194440e-4)
+_LN2 = np.float32(0.6931471805599453)
+_HUGE = np.float32(np.finfo(np.float32).max)
 # IEEE division (inf / NaN as torch gives them, no ZeroDivisionError), cached compilation.
 _jit = nb.njit(cache=True, error_model="numpy")
 # Loops over independent queries or rows, split across numba's threads (the CPU is otherwise
@@ -340,12 +344,55 @@ def _times(crow, col, kernel, v, out, transposed):
         _dense_rows_times(kernel, v, out)
 
 
-@_par
+@_jit
+def _log_into(x, out, scratch):
+    """out = log(x) for positive normal float32 ``x`` (anything else gives garbage), within
+    about 2 ulp; ``scratch``: int32 of its length. x = m 2^e with m in [sqrt(1/2), sqrt(2)),
+    then log(m) by the series in s = (m - 1) / (m + 1), all of which vectorises."""
+    bits = x.view(np.int32)
+    for i in range(x.shape[0]):
+        e = (bits[i] - np.int32(0x3F3504F3)) >> np.int32(23)  # 0x3F3504F3: sqrt(1/2)
+        scratch[i] = bits[i] - (e << np.int32(23))
+        out[i] = np.float32(e)
+    m = scratch.view(np.float32)
+    for i in range(x.shape[0]):
+        f = m[i] - np.float32(1.0)
+        t = f / (np.float32(2.0) + f)
+        z = t * t
+        w = z * z
+        r = z * (np.float32(0.66666662693) + w * np.float32(0.28498786688)) + w * (
+            np.float32(0.40000972152) + w * np.float32(0.24279078841))
+        half = np.float32(0.5) * f * f
+        out[i] = out[i] * _LN2 + (f - (half - t * (half + r)))
+
+
+@_jit
 def _relaxed(new, old, mass, relax):
-    """new <- new^relax old^(1 - relax) where mass > 0, else 0 (as the torch path)."""
+    """new <- new^relax old^(1 - relax) where mass > 0, else 0 (as the torch path).
+
+    As exp(relax log new + (1 - relax) log old) with the vectorised log and exp (about 10 us
+    for 2,500 values against 90 us of scalar powf calls; 13 relaxed iterations a global-step
+    match call it 26 times); values outside their range (zero, subnormal, infinite, NaN, or a
+    result beyond [e^-80, e^60]) take powf."""
+    n = new.shape[0]
     rest = np.float32(1.0) - relax
-    for i in nb.prange(new.shape[0]):
-        new[i] = new[i] ** relax * old[i] ** rest if mass[i] > 0 else np.float32(0.0)
+    log_new = np.empty(n, np.float32)
+    log_old = np.empty(n, np.float32)
+    bits = np.empty(n, np.int32)
+    _log_into(new, log_new, bits)
+    _log_into(old, log_old, bits)
+    for i in range(n):
+        log_new[i] = relax * log_new[i] + rest * log_old[i]
+    log_old[:] = log_new
+    _exp_clamped(log_old, bits)
+    for i in range(n):
+        x, y, z = new[i], old[i], log_new[i]
+        if mass[i] <= 0:
+            new[i] = np.float32(0.0)
+        elif _TINY <= x <= _HUGE and _TINY <= y <= _HUGE and _LOW <= z <= _HIGH:
+            new[i] = log_old[i]
+        else:
+            new[i] = x ** relax * y ** rest
 
 
 @_jit

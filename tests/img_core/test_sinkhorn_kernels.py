@@ -104,6 +104,32 @@ def test_compiled_exponential_is_within_two_ulp_and_clamped() -> None:
     assert np.all(np.isfinite(out)) and out.min() > 0
 
 
+def test_compiled_logarithm_and_over_relaxation() -> None:
+    rng = np.random.default_rng(1)
+    x = np.concatenate([np.exp(rng.uniform(-87, 88, 100_000)), [1.0, 0.5, 2.0, 1.5e-38,
+                                                               3.4e38]]).astype(np.float32)
+    out = np.empty_like(x)
+    kernels._log_into(x, out, np.empty(len(x), np.int32))
+    exact = np.log(x.astype(np.float64))
+    assert np.abs(out - exact).max() <= 2.0 * 2.0**-24 * np.maximum(np.abs(exact), 1.0).max()
+    assert out[-5] == 0.0
+    # new^1.8 old^-0.8 where the mass is positive; zero, subnormal, infinite and NaN scalings
+    # and results beyond the exponential's range as powf gives them.
+    new = np.exp(rng.normal(0, 3, 3000)).astype(np.float32)
+    old = np.exp(rng.normal(0, 3, 3000)).astype(np.float32)
+    new[:5] = [0.0, 1e-40, np.inf, np.nan, 1e30]
+    mass = np.ones(3000, np.float32)
+    mass[7] = 0.0
+    got = new.copy()
+    kernels._relaxed(got, old, mass, np.float32(1.8))
+    with np.errstate(all="ignore"):
+        want = np.where(mass > 0, new.astype(np.float64) ** 1.8 * old.astype(np.float64) ** -0.8,
+                        0.0)
+    assert got[0] == 0.0 and got[2] == np.inf and np.isnan(got[3]) and got[4] == np.inf
+    assert got[7] == 0.0
+    np.testing.assert_allclose(got[8:], want[8:], rtol=1e-5)
+
+
 @pytest.mark.parametrize("cells", [(40, 55), (290, 310)])
 def test_dense_coarse_solve_matches_the_torch_solve(cells: tuple[int, int]) -> None:
     """The multiscale solve's problem between cell centroids, both ways: the same iterations,
