@@ -19,7 +19,8 @@ torch operations, 1.4-1.6 ms here), the cells themselves (0.35 -> 0.2 ms) and ev
 exponential moved here, the exponentials from numba's scalar libm call (3.5 ns a value) to a
 vectorised polynomial (1 ns, within 2 ulp): the match took 13.7-14.6 ms against 17.3-19.2 ms.
 The over-relaxed iterations' powers new^w old^(1 - w) then went the same way (exp of a
-vectorised log: ~10 us for 2,500 values against ~90 us of scalar powf, 26 calls a match).
+vectorised log: 14 us for 2,500 values against 31-33 us of scalar powf on two threads, 90 on
+one; 26 calls a match, so about 0.45 ms of it).
 From there on the kernels agree with the torch path to float32 rounding, not bit for bit.
 They run on CPU tensors' numpy views; CUDA problems keep the torch code. The first call in a
 fresh checkout compiles them (a few seconds, cached beside this file).
@@ -370,10 +371,10 @@ def _log_into(x, out, scratch):
 def _relaxed(new, old, mass, relax):
     """new <- new^relax old^(1 - relax) where mass > 0, else 0 (as the torch path).
 
-    As exp(relax log new + (1 - relax) log old) with the vectorised log and exp (about 10 us
-    for 2,500 values against 90 us of scalar powf calls; 13 relaxed iterations a global-step
-    match call it 26 times); values outside their range (zero, subnormal, infinite, NaN, or a
-    result beyond [e^-80, e^60]) take powf."""
+    As exp(relax log new + (1 - relax) log old) with the vectorised log and exp, on one
+    thread (14 us for 2,500 values against 31-33 us of scalar powf calls on two threads; 13
+    relaxed iterations a global-step match call it 26 times); values outside their range
+    (zero, subnormal, infinite, NaN, or a result beyond [e^-80, e^60]) take powf."""
     n = new.shape[0]
     rest = np.float32(1.0) - relax
     log_new = np.empty(n, np.float32)
