@@ -134,9 +134,24 @@ def _stand_off(p: np.ndarray, offsets: np.ndarray, factor: float, k: int,
     return (diff > factor * scale) & (diff > factor * np.maximum(spread, 0.25 * scale))
 
 
+def one_sided(offsets: np.ndarray, max_side_share: float, z: float = 3.0) -> bool:
+    """True when more than ``max_side_share`` of the signed ``offsets`` (n,) lie on one side of
+    the mesh, by more than ``z`` binomial stds of an even split.
+
+    Moved points are as likely to lie inside the mesh as outside it. Where a mesh cuts the
+    cloud's convex edges, the points it leaves out there all lie outside; where it bridges a
+    concavity, inside.
+    """
+    n = len(offsets)
+    if n == 0 or max_side_share >= 1.0:
+        return False
+    side = max(int((offsets > 0).sum()), int((offsets < 0).sum()))
+    return side > max_side_share * n and side - 0.5 * n > z * 0.5 * np.sqrt(n)
+
+
 def isolated_rounds(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
                     factor: float, share: float, rounds: int, min_kept: int,
-                    k: int = 16, floor: float = 0.0) -> np.ndarray:
+                    k: int = 16, floor: float = 0.0, max_side_share: float = 1.0) -> np.ndarray:
     """(N,) bool: the points of ``points: (N, 3)`` that up to ``rounds`` rounds of
     :func:`isolated_outliers` (``k`` neighbours) leave out, each round on the points the last
     one kept.
@@ -146,7 +161,9 @@ def isolated_rounds(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
     points are where the mesh bends sharply, not noise). With many moved points, those that
     stand off least hide among each other in the first round and stand out once the farthest
     are gone: the box with 40 % of its points moved by 3 mm (seed 0, its coarse mesh) loses
-    312 points in one round and 421 in three.
+    312 points in one round and 421 in three. A round whose flagged points are
+    :func:`one_sided` (more than ``max_side_share`` of them on one side of the mesh; 1: no
+    check) found the mesh's own bias, not noise, and ends the search too.
     """
     p = np.asarray(points, np.float64)
     left_out = np.zeros(len(p), bool)
@@ -160,6 +177,11 @@ def isolated_rounds(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
         drop = _stand_off(p[kept], offsets[kept], factor, k, floor)
         n = int(drop.sum())
         if n == 0 or n < share * len(kept) or len(kept) - n < min_kept:
+            break
+        if one_sided(offsets[kept[drop]], max_side_share):
+            log.info("isolated outliers: %d flagged points, %.0f %% of them outside the mesh: "
+                     "its bias, not noise; none left out", n,
+                     100.0 * float((offsets[kept[drop]] > 0).mean()))
             break
         left_out[kept[drop]] = True
         kept = kept[~drop]

@@ -207,6 +207,15 @@ class FineConfig:
     """The isolated outliers are left out only when they are at least this share of the cloud:
     a clean cloud's few flagged points are where R2 bends sharply, not noise (dropping the 95
     that a global-only test flagged on clean Max Planck cost 0.013 mm)."""
+    isolated_max_side_share: float = 0.8
+    """A round of the isolated-outlier test whose flagged points lie more than this share on
+    one side of R2 (and by more than 3 binomial stds; :func:`img_core.inliers.one_sided`) is
+    R2's own bias and leaves nothing out; 1: no check. Moved points lie inside and outside R2
+    alike: over the benchmark's noisy cells (seed 0, 2,562 vertices) every round that counted
+    had 41-64 % of its points outside. Where R2 rounds a clean box's edges the points there
+    all lie outside (95-96 % of the flagged), where it bridges the clean rabbit's hollows
+    inside (88 %). The box's seed 4 at 2466140 flagged 54 points (2.2 %, over
+    ``isolated_share``) and its fine mesh reached 0.153 mm, the other seeds 0.134-0.136."""
     vertex_rows: float = 2.0
     """The alpha term uses at most this many vertices per local-cloud point (random subset)."""
     epochs: int = 150
@@ -289,6 +298,9 @@ class FineConfig:
                              f"got {self.isolated_max_density}")
         if self.isolated_rounds < 1:
             raise InputError(f"fine isolated_rounds must be >= 1, got {self.isolated_rounds}")
+        if not 0.5 <= self.isolated_max_side_share <= 1.0:
+            raise InputError("fine isolated_max_side_share must be in [0.5, 1], "
+                             f"got {self.isolated_max_side_share}")
         if not self.final_stderr >= 0:
             raise InputError(f"fine final_stderr must be >= 0, got {self.final_stderr}")
         if not self.final_scale_gate >= 0 or not 0 < self.final_scale_margin <= 1:

@@ -448,7 +448,8 @@ def _drop_isolated(points: np.ndarray, r2: np.ndarray, faces: np.ndarray, cfg: F
     dense = len(r2) > cfg.isolated_max_density * len(points)
     drop = isolated_rounds(points, r2, faces, cfg.isolated_factor, cfg.isolated_share,
                            cfg.isolated_rounds, max(cfg.min_points, MIN_INLIERS),
-                           floor=cfg.isolated_dense_floor * spacing if dense else 0.0)
+                           floor=cfg.isolated_dense_floor * spacing if dense else 0.0,
+                           max_side_share=cfg.isolated_max_side_share)
     n = int(drop.sum())
     if n == 0:
         return points, spacing, noise, 0

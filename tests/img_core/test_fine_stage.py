@@ -196,7 +196,8 @@ def test_the_isolated_test_is_floored_on_meshes_much_denser_than_the_cloud(case,
     assert high.isolated == 0 and not high.skipped
     zero = fine_mapping(noisy, ref, r2, replace(dense, isolated_dense_floor=0.0))
     assert zero.isolated == usual.isolated
-    for bad in ({"isolated_max_density": 0.0}, {"isolated_dense_floor": -1.0}):
+    for bad in ({"isolated_max_density": 0.0}, {"isolated_dense_floor": -1.0},
+                {"isolated_max_side_share": 0.4}, {"isolated_max_side_share": 1.5}):
         with pytest.raises(InputError, match=next(iter(bad))):
             FineConfig(**bad)
 

@@ -11,6 +11,7 @@ from img_core.inliers import (
     isolated_outliers,
     isolated_rounds,
     noise_spacings,
+    one_sided,
     signed_offsets,
     within,
 )
@@ -141,3 +142,33 @@ def test_a_floor_on_the_robust_std_flags_only_the_farther_moved_points(
     assert floored[far].mean() > 0.9
     assert not isolated_outliers(noisy, vertices, faces, 4.0, floor=1.0).any()
     assert not isolated_rounds(noisy, vertices, faces, 4.0, 0.02, 3, 100, floor=1.0).any()
+
+
+def test_one_sided_needs_both_the_share_and_a_significant_split():
+    assert one_sided(np.array([1.0] * 46 + [-1.0] * 2), 0.8)  # 96 %: a box's rounded edges
+    assert one_sided(-np.array([1.0] * 44 + [-1.0] * 6), 0.8)  # 88 % inside: a bridged hollow
+    assert not one_sided(np.array([1.0] * 31 + [-1.0] * 17), 0.8)  # 65 %: moved points
+    assert not one_sided(np.array([1.0] * 8 + [-1.0] * 2), 0.8)  # 80 % of 10: chance
+    assert not one_sided(np.ones(48), 1.0)  # the check off
+    assert not one_sided(np.zeros(0), 0.8)
+
+
+def test_points_a_mesh_cuts_off_all_on_one_side_are_not_left_out(
+        mesh_on_ellipsoid, on_ellipsoid, move_points):
+    """A belt of the mesh pulled 3 % in, as a mesh rounds a box's edge: the clean points over it
+    stand off alone, all outside; the side check keeps them, yet still finds moved points."""
+    vertices, faces = mesh_on_ellipsoid
+    belt = vertices.copy()
+    belt[np.abs(vertices[:, 0]) < 0.03] *= 0.97
+    clean = on_ellipsoid(2500, 7)
+    flagged = isolated_outliers(clean, belt, faces, 4.0)
+    assert flagged.mean() > 0.01
+    assert (signed_offsets(clean[flagged], belt, faces) > 0).all()
+    unchecked = isolated_rounds(clean, belt, faces, 4.0, 0.01, 3, 100)
+    np.testing.assert_array_equal(unchecked & flagged, flagged)
+    assert not isolated_rounds(clean, belt, faces, 4.0, 0.01, 3, 100, max_side_share=0.8).any()
+    noisy, moved = move_points(clean, np.random.default_rng(8), 0.2, 0.05)
+    checked = isolated_rounds(noisy, vertices, faces, 4.0, 0.02, 3, 100, max_side_share=0.8)
+    np.testing.assert_array_equal(checked, isolated_rounds(noisy, vertices, faces, 4.0, 0.02, 3,
+                                                           100))
+    assert checked[moved].mean() > 0.5 and checked[~moved].mean() < 0.01
