@@ -11,7 +11,8 @@ from scipy.spatial.transform import Rotation
 
 from img_core.errors import InputError
 from img_core.mesh_ops import vertex_normals
-from img_core.mlp import BatchedMLP, FixedTargets, Progress, adam, train_fixed
+from img_core.mlp import BatchedMLP, FixedTargets, Progress, train_fixed
+from img_core.optim import CosineDecay, adam
 from img_core.reference import ReferenceMesh
 from img_core.sampling import fibonacci_sphere
 from img_core.sinkhorn import SinkhornConfig, SinkhornState, match
@@ -188,9 +189,7 @@ def _train(
     generator: torch.Generator,
 ) -> tuple[bool, float, list[float], float]:
     opt = adam(model.parameters(), config.lr)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(
-        opt, T_max=max(config.epochs, 1), eta_min=config.lr_final
-    )
+    sched = CosineDecay(opt, config.epochs, config.lr_final)
     warm: SinkhornState | None = None
     losses: list[float] = []
     best = (float("inf"), None)

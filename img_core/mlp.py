@@ -15,6 +15,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from img_core.optim import CosineDecay, adam
+
 WIDTHS = (3, 128, 256, 512, 512, 3)
 """Layer widths of every iMG network (the paper's 3-128-256-512-512-3, ReLU between)."""
 
@@ -163,19 +165,6 @@ def per_model_loss(pred: torch.Tensor, data: FixedTargets) -> torch.Tensor:
     return (dist * data.weights).sum(dim=1)
 
 
-def adam(params, lr: float) -> torch.optim.Adam:
-    """Adam for ``params`` with the fused (single-kernel) update where torch has one.
-
-    On the 2-core CPU the fused step is 6x (32 coarse MLPs, 14 M parameters: 52 -> 8.6 ms) to 9x
-    (200 fine MLPs: 459 -> 52 ms) faster than the default multi-tensor one; it is the same update.
-    """
-    params = list(params)
-    try:
-        return torch.optim.Adam(params, lr=lr, fused=True)
-    except (RuntimeError, TypeError):  # a device or dtype without a fused kernel
-        return torch.optim.Adam(params, lr=lr)
-
-
 def train_fixed(
     model: BatchedMLP,
     data: FixedTargets,
@@ -192,11 +181,7 @@ def train_fixed(
     <= 0 keeps ``lr`` constant.
     """
     opt = adam(model.parameters(), lr)
-    sched = (
-        torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(epochs, 1), eta_min=lr_final)
-        if lr_final is not None and lr_final > 0
-        else None
-    )
+    sched = CosineDecay(opt, epochs, lr_final) if lr_final is not None and lr_final > 0 else None
     loss_b = torch.zeros(model.n_models)
     for epoch in range(epochs):
         opt.zero_grad(set_to_none=True)
