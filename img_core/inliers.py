@@ -178,10 +178,10 @@ def isolated_rounds(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
         n = int(drop.sum())
         if n == 0 or n < share * len(kept) or len(kept) - n < min_kept:
             break
-        if one_sided(offsets[kept[drop]], max_side_share):
+        flagged = offsets[kept[drop]]
+        if one_sided(flagged, max_side_share):
             log.info("isolated outliers: %d flagged points, %.0f %% of them outside the mesh: "
-                     "its bias, not noise; none left out", n,
-                     100.0 * float((offsets[kept[drop]] > 0).mean()))
+                     "its bias, not noise; none left out", n, 100.0 * float((flagged > 0).mean()))
             break
         left_out[kept[drop]] = True
         kept = kept[~drop]
