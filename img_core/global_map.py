@@ -70,6 +70,25 @@ class GlobalConfig:
     alone, fixed samples: 0.287, with 185 vertices more than 3 mm off. They cost about 20 ms
     a step (global mapping 57 -> 74 s on the AMD machine). See docs/benchmark.md for the
     whole pipeline."""
+    early_share: float = 0.5
+    """Share of the steps, from the first, that train on ``early_samples`` x |Pi| rotated
+    sphere samples instead of |Pi| (with ``rotate_samples`` only); 0: every step on |Pi|.
+
+    The early steps set the shape's layout, which fewer samples fit as well; the last steps,
+    on all |Pi|, fit the detail, and only they compete for the kept best state. A step on
+    1,250 samples (matched against all 2,500 points) takes about half the time of one on
+    2,500, so global mapping takes about a quarter less: 58 -> 42-48 s in one of the AMD
+    machine's slow hours. Seeds 0-4 (box and Max Planck 0-2), 2,562 V, fine PM in mm, 0 ->
+    0.5: rabbit 0.159 ± 0.003 -> 0.156 ± 0.003, Max Planck 0.098 -> 0.099, box 0.135 ->
+    0.136 (coarse 0.153 -> 0.156); R1 0.300 -> 0.302 on the rabbit. See docs/benchmark.md."""
+    early_samples: float = 0.5
+    """Sphere samples of the early steps as a share of |Pi|, in (0, 1] (see ``early_share``)."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.early_share < 1.0:
+            raise InputError(f"global early_share must be in [0, 1), got {self.early_share}")
+        if not 0.0 < self.early_samples <= 1.0:
+            raise InputError(f"global early_samples must be in (0, 1], got {self.early_samples}")
 
 
 @dataclass(frozen=True)
@@ -150,6 +169,10 @@ def global_mapping(
     samples = torch.as_tensor(
         fibonacci_sphere(len(points), config.beta), dtype=torch.float32, device=device
     )[None]
+    early = torch.as_tensor(
+        fibonacci_sphere(max(1, round(config.early_samples * len(points))), config.beta),
+        dtype=torch.float32, device=device,
+    )[None]
     ref_inputs = config.beta * reference.vertices
     restarts = 0
     while True:
@@ -157,8 +180,8 @@ def global_mapping(
         if config.init == "ellipsoid":
             _fit_ellipsoid(model, points, config, device)
         ok, loss, losses, agreement = _train(
-            model, samples, target, reference, ref_inputs, config, sinkhorn, device, progress,
-            generator,
+            model, (early, samples), target, reference, ref_inputs, config, sinkhorn, device,
+            progress, generator,
         )
         if ok or restarts >= config.max_restarts:
             if not ok:
@@ -178,7 +201,7 @@ def global_mapping(
 
 def _train(
     model: BatchedMLP,
-    samples: torch.Tensor,
+    sample_sets: tuple[torch.Tensor, torch.Tensor],
     target: torch.Tensor,
     reference: ReferenceMesh,
     ref_inputs: np.ndarray,
@@ -194,8 +217,10 @@ def _train(
     losses: list[float] = []
     best = (float("inf"), None)
     agreement = 1.0
+    early_steps = round(config.early_share * config.epochs) if config.rotate_samples else 0
     for epoch in range(config.epochs):
         opt.zero_grad(set_to_none=True)
+        samples = sample_sets[0] if epoch < early_steps else sample_sets[1]
         if config.rotate_samples:
             out = model(samples @ random_rotation(generator).to(device))[0]
         else:
@@ -206,7 +231,7 @@ def _train(
         loss.backward()
         value = float(loss.detach())
         losses.append(value)
-        if value < best[0]:
+        if epoch >= early_steps and value < best[0]:
             best = (value, [p.detach().clone() for p in model.parameters()])
         opt.step()
         sched.step()

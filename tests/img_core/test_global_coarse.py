@@ -23,7 +23,7 @@ from img_core.mesh_ops import vertex_normals
 from img_core.metrics import point_to_mesh
 from img_core.mlp import BatchedMLP
 from img_core.reference import icosphere_reference
-from img_core.sinkhorn import SinkhornConfig
+from img_core.sinkhorn import SinkhornConfig, match
 
 AXES = np.array([0.9, 0.6, 0.45])
 CPU = torch.device("cpu")
@@ -92,9 +92,36 @@ def test_global_mapping_fits_the_cloud_and_repeats_with_the_seed(small):
     assert a.restarts == 0 and a.normal_agreement > 0.7
     assert a.vertices.shape == ref.vertices.shape
     assert len(a.losses) == 160 and a.loss < a.losses[0]
+    # the kept state is the best of the steps on all samples, not of the early, lighter ones
+    assert a.loss == min(a.losses[80:])
     start = point_to_mesh(points, principal_ellipsoid(points, ref.vertices), ref.faces).mean()
     fitted = point_to_mesh(points, a.vertices, ref.faces).mean()
     assert fitted < 0.5 * start and fitted < 0.015
+
+
+def test_early_steps_match_fewer_samples_and_bad_shares_are_refused(small, monkeypatch):
+    ref, points, _ = small
+    import img_core.global_map as gm
+
+    sizes = []
+
+    def spy(x, *args, **kwargs):
+        sizes.append(x.shape[0])
+        return match(x, *args, **kwargs)
+
+    monkeypatch.setattr(gm, "match", spy)
+    cfg = GlobalConfig(epochs=20, check_epochs=20, early_share=0.25, early_samples=0.4)
+    out = global_mapping(points, ref, cfg, SinkhornConfig(), torch.Generator().manual_seed(0), CPU)
+    assert sizes == [480] * 5 + [1200] * 15
+    assert np.isfinite(out.vertices).all() and out.loss == min(out.losses[5:])
+    sizes.clear()
+    global_mapping(points, ref, replace(cfg, early_share=0.0), SinkhornConfig(),
+                   torch.Generator().manual_seed(0), CPU)
+    assert sizes == [1200] * 20
+    for bad in ({"early_share": 1.0}, {"early_share": -0.1}, {"early_samples": 0.0},
+                {"early_samples": 1.5}):
+        with pytest.raises(InputError, match="early_"):
+            GlobalConfig(**bad)
 
 
 def test_random_rotations_are_proper_uniform_and_repeat_with_the_generator():
