@@ -77,10 +77,11 @@ class GlobalConfig:
     The early steps set the shape's layout, which fewer samples fit as well; the last steps,
     on all |Pi|, fit the detail, and only they compete for the kept best state. A step on
     1,250 samples (matched against all 2,500 points) takes about half the time of one on
-    2,500, so global mapping takes about a quarter less: 58 -> 42-48 s in one of the AMD
-    machine's slow hours. Seeds 0-4 (box and Max Planck 0-2), 2,562 V, fine PM in mm, 0 ->
-    0.5: rabbit 0.159 ± 0.003 -> 0.156 ± 0.003, Max Planck 0.098 -> 0.099, box 0.135 ->
-    0.136 (coarse 0.153 -> 0.156); R1 0.300 -> 0.302 on the rabbit. See docs/benchmark.md."""
+    2,500, so global mapping takes about a quarter less: 58-73 -> 46-52 s, alternated in one
+    of the AMD machine's slow hours. Seeds 0-4 (box and Max Planck 0-2), 2,562 V, fine PM in
+    mm, 0 -> 0.5: rabbit 0.159 ± 0.003 -> 0.156 ± 0.003, Max Planck 0.098 -> 0.099, box
+    0.135 -> 0.137 (coarse 0.153 -> 0.158), iPhone scan 1.200 -> 1.205; R1 0.300 -> 0.302 on
+    the rabbit. See docs/benchmark.md."""
     early_samples: float = 0.5
     """Sphere samples of the early steps as a share of |Pi|, in (0, 1] (see ``early_share``)."""
 
