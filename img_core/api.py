@@ -230,7 +230,8 @@ def generate(
         from img_core.fine.stage import fine_mapping
 
         t0 = time.perf_counter()
-        f = fine_mapping(p, ref, current, cfg.fine, cfg.sinkhorn, gen, dev, progress, low)
+        f = fine_mapping(p, ref, current, cfg.fine, cfg.sinkhorn, gen, dev, progress, low,
+                         skip_faces=holes)
         current, n_filled, _, counted = filled(f.vertices, True, current)
         results.append(
             StageResult(

@@ -141,19 +141,28 @@ def _check(points: np.ndarray, reference: ReferenceMesh, r2: np.ndarray) -> None
 
 def _prepare(points: np.ndarray, lm: LocalMeshes, r2: np.ndarray, faces: np.ndarray,
              cfg: FineConfig, sinkhorn: SinkhornConfig | None,
-             rng: np.random.Generator) -> list[_Local]:
-    """Local frames, Lloyd samples, the vertices' surface targets and the fixed matches."""
+             rng: np.random.Generator, skip_faces: np.ndarray | None = None,
+             fixed: np.ndarray | None = None) -> list[_Local]:
+    """Local frames, Lloyd samples, the vertices' surface targets and the fixed matches.
+
+    ``skip_faces`` (F,) bool: triangles to draw no samples from (filled holes); ``fixed`` (V,)
+    bool: vertices whose surface target is their own R2 position."""
     frames, samples, clouds, verts, train, surfs = [], [], [], [], [], []
     local_targets = None
     if cfg.surface_targets == "local":
         local_targets = quadric_targets(points, r2, cfg)
+        if fixed is not None:
+            local_targets[fixed] = r2[fixed]
+    sample_faces = faces if skip_faces is None else faces[~skip_faces]
     for j in range(lm.count):
         p = points[lm.points(j)]
         v = r2[lm.vertices(j)]
         centre = p.mean(axis=0)
         scale = 1.0 / max(float(np.linalg.norm(p - centre, axis=1).max()), 1e-12)
         pl, vl = (p - centre) * scale, (v - centre) * scale
-        lf = local_faces(faces, lm.vertices(j))
+        lf = local_faces(sample_faces, lm.vertices(j)) if len(sample_faces) else sample_faces
+        if not len(lf):
+            lf = local_faces(faces, lm.vertices(j))
         if len(lf):
             s = lloyd_samples(vl, lf, len(pl), rng)
         else:  # a scattered leftover set: jittered copies of its vertices
@@ -184,6 +193,14 @@ def _prepare(points: np.ndarray, lm: LocalMeshes, r2: np.ndarray, faces: np.ndar
         out.append(_Local(frames[j][0], frames[j][1], verts[j], train[j], samples[j], idx[j],
                           held, surfs[j][idx[n + j]]))
     return out
+
+
+def hole_interior(faces: np.ndarray, hole_faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    """(V,) bool: the vertices whose every triangle of ``faces: (F, 3)`` is in ``hole_faces``
+    (F,) bool, the inside of the filled holes (their rim vertices also touch the surface)."""
+    around = np.bincount(faces.ravel(), minlength=n_vertices)
+    in_holes = np.bincount(faces[hole_faces].ravel(), minlength=n_vertices)
+    return (around > 0) & (in_holes == around)
 
 
 def quadric_targets(points: np.ndarray, queries: np.ndarray, cfg: FineConfig,
@@ -289,15 +306,30 @@ def fine_mapping(
     device: torch.device | str = "cpu",
     progress: Progress | None = None,
     hidden_dtype: torch.dtype | None = None,
+    skip_faces: np.ndarray | None = None,
 ) -> FineResult:
     """Deform R2 ``r2_vertices: (V, 3)`` onto ``points: (N, 3)`` (normalised frame) -> R3.
 
     ``hidden_dtype``: see :class:`BatchedMLP` (None: float32 throughout).
+    ``skip_faces``: (F,) bool, the triangles of the holes of the cloud that the last fill
+    spanned (:mod:`img_core.holes`). No samples are drawn from them, and the vertices inside
+    (every triangle around them a hole's) stay where the fill put them: the quadrics of the
+    nearest points, a hole's width away on its rim, dragged them into the object (the iPhone
+    box scan at 36,002 vertices, seed 0: 36 of them moved 3-43 mm into the cube's open bottom
+    and fine PM went from coarse's 1.230 to 1.351 mm).
     """
     cfg = config or FineConfig()
     p = np.asarray(points, np.float64)
     r2 = np.asarray(r2_vertices, np.float64)
     _check(p, reference, r2)
+    fixed = None
+    if skip_faces is not None:
+        skip_faces = np.asarray(skip_faces, bool)
+        if skip_faces.shape != (len(reference.faces),):
+            raise InputError(f"skip_faces has shape {skip_faces.shape}, expected "
+                             f"({len(reference.faces)},)")
+        fixed = hole_interior(reference.faces, skip_faces, len(r2))
+        skip_faces = skip_faces if skip_faces.any() else None
     gen = generator if generator is not None else torch.Generator().manual_seed(0)
     rng = np.random.default_rng(int(torch.randint(0, 2**62, (1,), generator=gen)))
     dev = torch.device(device)
@@ -324,7 +356,7 @@ def fine_mapping(
     blocks = divide_into_blocks(p, tau, cfg)
     lm = build_local_meshes(p, blocks, reference.directions, reference.faces, r2, cfg)
     t1 = time.perf_counter()
-    locs = _prepare(p, lm, r2, reference.faces, cfg, sinkhorn, rng)
+    locs = _prepare(p, lm, r2, reference.faces, cfg, sinkhorn, rng, skip_faces, fixed)
     t2 = time.perf_counter()
     log.info("fine: tau_e=%.4g, %d blocks, %d local meshes", tau, blocks.count, lm.count)
 
@@ -380,8 +412,10 @@ def fine_mapping(
 
     fused_r3 = fuse_top_k(lm.vertex_idx, lm.vertex_weight, np.concatenate(final), len(r2),
                           cfg.top_k, fallback=r2)
+    if fixed is not None:
+        fused_r3[fixed] = r2[fixed]
     r3, reverted, kept_r2, wider = _finish(p, r2, fused_r3, reference.faces, cfg, spacing,
-                                           gate_noise)
+                                           gate_noise, fixed)
     t4 = time.perf_counter()
     sizes = np.column_stack([np.diff(lm.vertex_ptr), np.diff(lm.point_ptr)])
     return FineResult(r3, tau, blocks.count, lm.count, sizes, float(loss1.mean()),
@@ -392,11 +426,11 @@ def fine_mapping(
 
 
 def _finish(p: np.ndarray, r2: np.ndarray, fused_r3: np.ndarray, faces: np.ndarray,
-            cfg: FineConfig, spacing: float, gate_noise: float
-            ) -> tuple[np.ndarray, int, bool, int]:
-    """R3 from the fused network outputs: the final projection, the strain limit, untangling
-    and ``keep_better``; returns (R3, vertices reverted by untangling, whether R2 was kept,
-    vertices projected onto wider quadrics)."""
+            cfg: FineConfig, spacing: float, gate_noise: float,
+            fixed: np.ndarray | None = None) -> tuple[np.ndarray, int, bool, int]:
+    """R3 from the fused network outputs: the final projection (not of the ``fixed`` (V,)
+    bool vertices), the strain limit, untangling and ``keep_better``; returns (R3, vertices
+    reverted by untangling, whether R2 was kept, vertices projected onto wider quadrics)."""
     r3 = fused_r3
     wider = 0
     if (cfg.final_projection and cfg.surface_targets == "local"
@@ -412,6 +446,8 @@ def _finish(p: np.ndarray, r2: np.ndarray, fused_r3: np.ndarray, faces: np.ndarr
                         0.0, 1.0)
         if choice.stderr is not None:
             share *= significant_share(onto - r3, choice.stderr, cfg.final_stderr)
+        if fixed is not None:
+            share[fixed] = 0.0
         r3 = r3 + share[:, None] * (onto - r3)
     r3 = limit_strain(r2, r3, faces, cfg.max_strain)
     reverted = 0

@@ -17,6 +17,7 @@ from img_core.fine.stage import (
     _Local,
     cloud_distance,
     fine_mapping,
+    hole_interior,
 )
 from img_core.inliers import drop_outliers
 from img_core.metrics import pm_distance, pm_distance_to_points, self_intersections
@@ -251,6 +252,52 @@ def test_final_projection_moves_untrained_r3_onto_the_cloud(case):
         FineConfig(final_tukey=0.0)
     with pytest.raises(InputError, match="final_robust"):
         FineConfig(final_robust=-1)
+
+
+def _bottom_hole(ellipsoid):
+    """The ellipsoid's cloud without its bottom (z < -0.3: a turntable scan's unseen base) and
+    an R2 on the ellipsoid with the bottom's vertices flattened onto z = -0.3, as the hole
+    fill spans it; the hole's triangles are those with every corner below z = -0.28."""
+    rng = np.random.default_rng(4)
+    ref = icosphere_reference(642)
+    on = ellipsoid.points(rng.normal(size=(1500, 3)))
+    points = on[on[:, 2] > -0.3]
+    r2 = ellipsoid.radial(ref.directions)
+    r2[:, 2] = np.maximum(r2[:, 2], -0.3)
+    holes = np.all(r2[ref.faces][..., 2] < -0.28, axis=1)
+    return ref, points, r2, holes
+
+
+def test_hole_interior_is_the_vertices_with_only_hole_triangles_around_them():
+    ref = icosphere_reference(642)
+    holes = np.all(ref.directions[ref.faces][..., 2] < -0.5, axis=1)
+    inside = hole_interior(ref.faces, holes, ref.n_vertices)
+    for v in range(ref.n_vertices):
+        around = np.any(ref.faces == v, axis=1)
+        assert inside[v] == bool(holes[around].all())
+    rim = np.unique(ref.faces[holes])
+    assert 0 < inside.sum() < len(rim)  # the rim's vertices touch the surface too
+    assert not hole_interior(ref.faces, np.zeros(len(ref.faces), bool), ref.n_vertices).any()
+
+
+def test_fine_mapping_leaves_a_filled_hole_where_the_fill_put_it(ellipsoid):
+    """Without the hole's triangles the quadrics of the rim's points drag the flat bottom's
+    vertices (a hole's width from every point) off it; with them each stays exactly, and
+    the rest still moves onto the cloud."""
+    ref, points, r2, holes = _bottom_hole(ellipsoid)
+    inside = hole_interior(ref.faces, holes, ref.n_vertices)
+    assert inside.sum() >= 10
+    cfg = FineConfig(epochs=20, keep_better=False, max_rows_per_chunk=3000)
+    free = fine_mapping(points, ref, r2, cfg, generator=torch.Generator().manual_seed(0))
+    kept = fine_mapping(points, ref, r2, cfg, generator=torch.Generator().manual_seed(0),
+                        skip_faces=holes)
+    drag = np.linalg.norm(free.vertices[inside] - r2[inside], axis=1)
+    assert drag.max() > 0.02  # 2 % of the ellipsoid's largest semi-axis
+    assert np.array_equal(kept.vertices[inside], r2[inside])
+    surface = ~np.isin(np.arange(ref.n_vertices), np.unique(ref.faces[holes]))
+    assert np.abs(kept.vertices[surface] - r2[surface]).max() > 0
+    with pytest.raises(InputError, match="skip_faces"):
+        fine_mapping(points, ref, r2, cfg, skip_faces=holes[:-1])
 
 
 def test_bad_inputs_raise(case):
