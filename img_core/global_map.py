@@ -68,7 +68,7 @@ class GlobalConfig:
     samples, another set once rotated: reusing the target potential (support rebuilt) gave
     0.428 mm, rotations of at most 0.07 rad with the usual warm start 0.440. Cold matchings
     alone, fixed samples: 0.287, with 185 vertices more than 3 mm off. They cost about 20 ms
-    a step (global mapping 57 -> 74 s on the AMD machine). See docs/benchmark.md for the
+    a step (global mapping 57 -> 74 s on the AMD machine). See docs/benchmark-history.md for the
     whole pipeline."""
     early_share: float = 0.5
     """Share of the steps, from the first, that train on ``early_samples`` x |Pi| rotated
@@ -81,7 +81,7 @@ class GlobalConfig:
     of the AMD machine's slow hours. Seeds 0-4 (box and Max Planck 0-2), 2,562 V, fine PM in
     mm, 0 -> 0.5: rabbit 0.159 ± 0.003 -> 0.156 ± 0.003, Max Planck 0.098 -> 0.099, box
     0.135 -> 0.137 (coarse 0.153 -> 0.158), iPhone scan 1.200 -> 1.205; R1 0.300 -> 0.302 on
-    the rabbit. See docs/benchmark.md."""
+    the rabbit. See docs/benchmark-history.md."""
     early_samples: float = 0.5
     """Sphere samples of the early steps as a share of |Pi|, in (0, 1] (see ``early_share``)."""
 

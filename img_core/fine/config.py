@@ -106,7 +106,7 @@ class FineConfig:
     0.245 -> 0.183 (coarse 0.216, ratio 0.56); the clean shapes (ratios 0.89-4.4) and the iPhone
     scan (0.80 / 0.81) are unchanged. At 0.8 the scan went 1.243 -> 1.254. On such a cloud
     ``keep_better`` measures the vertices against the chosen quadrics too. See
-    docs/benchmark.md for the rest of the grid."""
+    docs/benchmark-history.md for the rest of the grid."""
     final_scale_margin: float = 0.7
     """A wider quadric replaces a vertex's narrow one only when it scores below this times the
     narrow one's leave-one-out score (see ``final_scale_gate``)."""
@@ -174,7 +174,7 @@ class FineConfig:
     14 noisy grid cells that read within ``max_noise``, fine farther than coarse in 6 with
     one round (5 with ``isolated_rounds`` 3), 11 before; farther than before in 2 (Max
     Planck 40 % / 1 mm 0.173 -> 0.184, bunny 40 % / 1 mm 0.243 -> 0.248); see
-    docs/benchmark.md. The clean shapes flag 22-26 points at 4, under
+    docs/benchmark-history.md. The clean shapes flag 22-26 points at 4, under
     ``isolated_share``, so they are untouched."""
     isolated_rounds: int = 3
     """Rounds of the isolated-outlier test (:func:`img_core.inliers.isolated_rounds`), each on
@@ -184,7 +184,7 @@ class FineConfig:
     -> 3 (points left out): box 40 % / 3 mm 0.356 -> 0.320 (312 -> 421; coarse 0.326), 40 % / 1
     mm 0.216 -> 0.209 (213 -> 295), 20 % / 1 mm 0.163 -> 0.160, 20 % / 3 mm 0.179 -> 0.180, Max
     Planck 20 % / 3 mm 0.144 -> 0.139; the other noisy cells stop after one round (see
-    docs/benchmark.md)."""
+    docs/benchmark-history.md)."""
     isolated_max_density: float = 2.0
     """On an R2 with more than this many vertices per cloud point the isolated-outlier test
     floors the cloud's robust std at ``isolated_dense_floor`` point spacings. It was calibrated
