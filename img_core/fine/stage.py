@@ -328,8 +328,10 @@ def fine_mapping(
         if skip_faces.shape != (len(reference.faces),):
             raise InputError(f"skip_faces has shape {skip_faces.shape}, expected "
                              f"({len(reference.faces)},)")
-        fixed = hole_interior(reference.faces, skip_faces, len(r2))
-        skip_faces = skip_faces if skip_faces.any() else None
+        if skip_faces.any():
+            fixed = hole_interior(reference.faces, skip_faces, len(r2))
+        else:
+            skip_faces = None
     gen = generator if generator is not None else torch.Generator().manual_seed(0)
     rng = np.random.default_rng(int(torch.randint(0, 2**62, (1,), generator=gen)))
     dev = torch.device(device)
@@ -412,8 +414,6 @@ def fine_mapping(
 
     fused_r3 = fuse_top_k(lm.vertex_idx, lm.vertex_weight, np.concatenate(final), len(r2),
                           cfg.top_k, fallback=r2)
-    if fixed is not None:
-        fused_r3[fixed] = r2[fixed]
     r3, reverted, kept_r2, wider = _finish(p, r2, fused_r3, reference.faces, cfg, spacing,
                                            gate_noise, fixed)
     t4 = time.perf_counter()
@@ -428,10 +428,11 @@ def fine_mapping(
 def _finish(p: np.ndarray, r2: np.ndarray, fused_r3: np.ndarray, faces: np.ndarray,
             cfg: FineConfig, spacing: float, gate_noise: float,
             fixed: np.ndarray | None = None) -> tuple[np.ndarray, int, bool, int]:
-    """R3 from the fused network outputs: the final projection (not of the ``fixed`` (V,)
-    bool vertices), the strain limit, untangling and ``keep_better``; returns (R3, vertices
-    reverted by untangling, whether R2 was kept, vertices projected onto wider quadrics)."""
-    r3 = fused_r3
+    """R3 from the fused network outputs (the ``fixed`` (V,) bool vertices at R2, and not
+    projected): the final projection, the strain limit, untangling and ``keep_better``;
+    returns (R3, vertices reverted by untangling, whether R2 was kept, vertices projected onto
+    wider quadrics)."""
+    r3 = fused_r3 if fixed is None else np.where(fixed[:, None], r2, fused_r3)
     wider = 0
     if (cfg.final_projection and cfg.surface_targets == "local"
             and gate_noise <= cfg.final_max_noise):
