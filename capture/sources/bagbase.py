@@ -6,6 +6,7 @@ import abc
 import logging
 from collections import deque
 from collections.abc import Iterator
+from dataclasses import dataclass
 from itertools import groupby
 from pathlib import Path
 from typing import ClassVar
@@ -22,6 +23,15 @@ log = logging.getLogger(__name__)
 
 MATCH_TOLERANCE_NS = 50_000_000
 """Colour images and turntable angles within 50 ms of a depth image belong to it."""
+
+
+@dataclass
+class _Near:
+    """The latest colour images, turntable angles and frame metadata, as (bag time, value)."""
+
+    colors: deque
+    angles: deque
+    metadata: deque
 
 
 class BagSource(FrameSource):
@@ -193,41 +203,46 @@ class BagSource(FrameSource):
             conns += self._conns[lay.color.name]
         if lay.angle is not None:
             conns += self._conns[lay.angle.name]
+        if lay.metadata is not None:
+            conns += self._conns[lay.metadata.name]
         limit = self.options.max_frames
-        colors: deque = deque(maxlen=3)
-        angles: deque = deque(maxlen=4)
+        near = _Near(deque(maxlen=3), deque(maxlen=4), deque(maxlen=4))
         pending: tuple[int, object] | None = None
         state = {"first_stamp": None, "count": 0, "valid": 0}
         for conn, t, raw in self._messages(conns):
             if pending is not None and t > pending[0] + MATCH_TOLERANCE_NS:
-                yield self._emit(pending, colors, angles, state)
+                yield self._emit(pending, near, state)
                 pending = None
                 if limit and state["count"] >= limit:
                     return
             if conn.topic == lay.depth.name:
                 if pending is not None:
-                    yield self._emit(pending, colors, angles, state)
+                    yield self._emit(pending, near, state)
                     if limit and state["count"] >= limit:
                         return
                 pending = (t, raw)
             elif lay.color is not None and conn.topic == lay.color.name:
-                colors.append((t, raw))
+                near.colors.append((t, raw))
+            elif lay.metadata is not None and conn.topic == lay.metadata.name:
+                near.metadata.append((t, raw))
             else:
                 try:
-                    angles.append((t, rosmsg.decode_scalar(raw, conn.msgtype, self.ros2)))
+                    near.angles.append((t, rosmsg.decode_scalar(raw, conn.msgtype, self.ros2)))
                 except (ValueError, UnicodeDecodeError):
                     log.warning("unreadable turntable angle on %s at %d ns", conn.topic, t)
         if pending is not None:
-            yield self._emit(pending, colors, angles, state)
+            yield self._emit(pending, near, state)
         if state["count"] and not state["valid"]:
             raise RecordingError(
                 f"all {state['count']} depth frames in {self.where} are invalid "
                 "(no pixel with a depth > 0)"
             )
 
-    def _emit(self, pending, colors, angles, state) -> DepthFrame:
+    def _emit(self, pending, near: _Near, state) -> DepthFrame:
         t, raw = pending
-        depth, stamp, unit_used = self._decode_depth(raw, t)
+        stamp_md, unit_md = self._frame_metadata(near.metadata, t)
+        depth, stamp, unit_used = self._decode_depth(raw, t, unit_md)
+        stamp = stamp_md if stamp_md is not None else stamp
         if state["first_stamp"] is None:
             state["first_stamp"] = stamp
         k = self.intrinsics
@@ -242,12 +257,32 @@ class BagSource(FrameSource):
             intrinsics=k,
             timestamp=(stamp - state["first_stamp"]) * 1e-9,
             index=index,
-            color=self._match_color(colors, t, depth.shape),
-            turntable_deg=_match_angle(angles, t),
+            color=self._match_color(near.colors, t, depth.shape),
+            turntable_deg=_match_angle(near.angles, t),
             meta={"topic": self.layout.depth.name, "depth_unit": unit_used, "bag_time_ns": t},
         )
 
-    def _decode_depth(self, raw, t: int) -> tuple[np.ndarray, int, float | None]:
+    def _frame_metadata(self, metadata, t: int) -> tuple[int | None, float | None]:
+        """(capture time ns, depth unit) from librealsense's metadata string written with the
+        image at bag time ``t``; None for what it does not say.
+
+        librealsense >= 2.58 stamps ROS2 images with the time they reached the recorder; the
+        frame's own timestamp (ms, in its timestamp domain) is only in this string.
+        """
+        if not metadata:
+            return None, None
+        tm, raw = min(metadata, key=lambda m: abs(m[0] - t))
+        if tm != t:
+            return None, None
+        kv = rosmsg.parse_kv(rosmsg.decode_text(raw, rosmsg.STRING, self.ros2))
+        ms, unit = _kv_float(kv, "timestamp"), _kv_float(kv, "depth_units")
+        return (None if ms is None else round(ms * 1e6)), (unit or None)
+
+    def _decode_depth(
+        self, raw, t: int, unit_md: float | None = None
+    ) -> tuple[np.ndarray, int, float | None]:
+        """(metres, stamp ns, unit): the unit is the image's own (librealsense >= 2.49 ROS1),
+        else its frame metadata's, else the recording's."""
         lay = self.layout
         topic = lay.depth
         try:
@@ -267,7 +302,7 @@ class BagSource(FrameSource):
             ) from None
         if pixels.ndim != 2:
             raise RecordingError(f"depth topic {topic.name} holds {pixels.shape} images, not HxW")
-        unit = _float32_clean(units) if units else self.depth_unit
+        unit = _float32_clean(units or unit_md) if units or unit_md else self.depth_unit
         if pixels.dtype == np.uint16 and unit is None:
             unit = 0.001
         return rosmsg.depth_metres(pixels, unit or 1.0), stamp or t, unit
@@ -305,6 +340,14 @@ def _match_angle(angles, t: int) -> float | None:
             return float((a0 + delta * (t - t0) / (t1 - t0)) % 360.0)
     tn, an = min(angles, key=lambda a: abs(a[0] - t))
     return float(an) if abs(tn - t) <= MATCH_TOLERANCE_NS else None
+
+
+def _kv_float(kv: dict[str, str], key: str) -> float | None:
+    try:
+        value = float(kv[key])
+    except (KeyError, ValueError):
+        return None
+    return value if np.isfinite(value) else None
 
 
 def _float32_clean(value: float) -> float:

@@ -2,7 +2,9 @@
 
 Understands librealsense's layout (``/device_0/sensor_0/Depth_0/image/data`` with
 ``.../info/camera_info`` in ROS1 or ``.../camera_info`` in ROS2, depth scale on
-``.../option/Depth_Units/value``) and generic ROS layouts (any 16UC1/mono16/32FC1 Image or
+``.../option/Depth_Units/value``; librealsense >= 2.58 writes ROS2 depth as compressedDepth on
+``.../image/data/compressedDepth``, colour on ``.../image/data/compressed``, the frame's own
+timestamp in ``.../image/metadata``) and generic ROS layouts (any 16UC1/mono16/32FC1 Image or
 compressedDepth topic, with a ``camera_info`` topic beside it).
 """
 
@@ -19,7 +21,10 @@ TURNTABLE_TOPIC = "/turntable/angle_deg"
 """Where img-capture's own recordings (and the synthetic ones) store the turntable angle:
 std_msgs/Float64 in degrees, one message per frame, stamped like the depth image."""
 
-_RS_STREAM = re.compile(r"^(/device_\d+/sensor_\d+)/(Depth|Color)_(\d+)/image/data$")
+_RS_STREAM = re.compile(
+    r"^((/device_\d+/sensor_\d+)/(Depth|Color)_(\d+))/image/data(/compressedDepth|/compressed)?$"
+)
+"""A librealsense stream's image topic; groups: stream, sensor, stream type, index."""
 _IMAGE_TYPES = (rosmsg.IMAGE, rosmsg.COMPRESSED, rosmsg.RS_RAW_FRAME)
 _INFO_TYPES = (rosmsg.CAMERA_INFO, rosmsg.RS_CAMERA_INFO, rosmsg.STRING)
 _SCALAR_TYPES = ("std_msgs/msg/Float64", "std_msgs/msg/Float32", rosmsg.STRING)
@@ -47,6 +52,8 @@ class BagLayout:
     depth_unit_topic: Topic | None = None
     color: Topic | None = None
     angle: Topic | None = None
+    metadata: Topic | None = None
+    """librealsense ROS2: the depth stream's ``key=value;...`` frame metadata (its timestamp)."""
 
 
 Peek = Callable[[Topic], "bytes | memoryview | None"]
@@ -63,7 +70,7 @@ def _image_kind(topic: Topic, peek: Peek, ros2: bool) -> tuple[str, str] | None:
     if topic.msgtype == rosmsg.RS_RAW_FRAME:
         m = _RS_STREAM.match(topic.name)
         # Untyped pixels: only librealsense's Z16 depth is decodable without its stream info.
-        return ("depth", "Z16") if m and m.group(2) == "Depth" else ("other", "raw")
+        return ("depth", "Z16") if m and m.group(3) == "Depth" else ("other", "raw")
     raw = peek(topic)
     if raw is None:
         return None
@@ -111,9 +118,16 @@ def _prefixes(name: str) -> list[str]:
 
 
 def find_info(image: Topic, topics: Sequence[Topic]) -> Topic | None:
-    """The camera-info topic nearest to ``image`` in the topic tree (or the only one)."""
+    """The camera-info topic nearest to ``image`` in the topic tree (or the only one).
+
+    For a librealsense stream its stream-level info comes first: librealsense >= 2.58 also writes
+    a CameraInfo per frame on ``.../image/camera_info``, but that one calls every distortion model
+    "plumb_bob", while the stream's ``.../camera_info`` string names the real one.
+    """
     by_name = {t.name: t for t in topics if t.msgtype in _INFO_TYPES}
-    for prefix in _prefixes(image.name):
+    m = _RS_STREAM.match(image.name)
+    prefixes = ([m.group(1)] if m else []) + _prefixes(image.name)
+    for prefix in prefixes:
         for name in (f"{prefix}/camera_info", f"{prefix}/info/camera_info"):
             if name in by_name:
                 return by_name[name]
@@ -146,9 +160,14 @@ def find_layout(
     m = _RS_STREAM.match(depth.name)
     kind = "realsense" if m else "generic"
     unit = None
+    metadata = None
     if m:
-        unit_name = f"{m.group(1)}/option/Depth_Units/value"
+        unit_name = f"{m.group(2)}/option/Depth_Units/value"
         unit = next((t for t in topics if t.name == unit_name), None)
+        meta_name = f"{m.group(1)}/image/metadata"
+        metadata = next(
+            (t for t in topics if t.name == meta_name and t.msgtype == rosmsg.STRING), None
+        )
     colors = [t for t in topics if kinds.get(t.name, ("",))[0] == "color"]
     color = None
     if m:
@@ -161,4 +180,4 @@ def find_layout(
         (t for t in topics if t.name.endswith(TURNTABLE_TOPIC) and t.msgtype in _SCALAR_TYPES),
         None,
     )
-    return BagLayout(kind, depth, info, kinds[depth.name][1], unit, color, angle)
+    return BagLayout(kind, depth, info, kinds[depth.name][1], unit, color, angle, metadata)
