@@ -227,7 +227,7 @@ def _roslz4(data: bytes) -> bytes:
     return lz4.frame.compress(data, store_size=False, block_linked=False, content_checksum=True)
 
 
-def _counts(frame: DepthFrame, unit: float) -> np.ndarray:
+def depth_counts(frame: DepthFrame, unit: float) -> np.ndarray:
     """(H, W) uint16 depth counts of ``frame`` (reuses the renderer's raw counts when exact)."""
     raw = frame.meta.get("depth_raw")
     if isinstance(raw, np.ndarray) and frame.meta.get("depth_unit") == unit:
@@ -363,7 +363,7 @@ class _RealSenseLayout:
             sink.write_text(f"{sensor}/option/{name}/description", STATIC_NS, description)
 
     def frame(self, frame: DepthFrame, n: int, t_ns: int) -> None:
-        counts = _counts(frame, self.unit)
+        counts = depth_counts(frame, self.unit)
         self._image(f"{DEPTH_STREAM}/image", "Depth", counts, "mono16", n, t_ns, self.unit)
         if self.color and frame.color is not None:
             self._image(f"{COLOR_STREAM}/image", "Color", frame.color, "rgb8", n, t_ns, 0.0)
@@ -434,7 +434,7 @@ class _GenericLayout:
         if opts.depth_encoding == "32FC1":
             pixels = np.nan_to_num(frame.depth, nan=0.0).astype(np.float32)
         else:
-            pixels = _counts(frame, 0.001)  # ROS convention: 16UC1 depth is millimetres
+            pixels = depth_counts(frame, 0.001)  # ROS convention: 16UC1 depth is millimetres
         targets = [GENERIC_DEPTH] + ([f"{GENERIC_ALIGNED}/image_raw"] if opts.aligned_copy else [])
         for topic in targets:
             info = topic.rsplit("/", 1)[0] + "/camera_info"
