@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -62,14 +62,18 @@ def synthesize(
     scene: TurntableScene | None = None,
     options: WriteOptions | None = None,
     progress: Progress | None = None,
+    angles: bool = True,
 ) -> SynthRecording:
     """Render a turntable scan of the mesh and write it to ``out`` with its truth files.
 
     ``out``: ``.bag`` (ROS1), ``.db3`` / ``.mcap`` (ROS2) or a folder name (ROS2 bag folder).
-    Frames stream from the renderer to the writer; nothing holds the whole recording.
+    ``angles``: record the turntable angles (False: a camera-only recording; the truth files
+    keep them). Frames stream from the renderer to the writer; nothing holds the whole recording.
     """
     scene = scene or TurntableScene()
     frames = render_turntable(vertices, faces, scene, progress=progress)
+    if not angles:
+        frames = (replace(f, turntable_deg=None) for f in frames)
     path = write_recording(out, frames, options, total=scene.views)
     ply, poses = write_truth(path, place_on_disc(vertices, scene.object_size), faces, scene)
     return SynthRecording(path, ply, poses)

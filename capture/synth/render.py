@@ -6,7 +6,8 @@ Frames (all right-handed, metres):
   axis, origin at the centre of the disc's top face. The ground-truth mesh lives here and every
   frame's ``pose`` maps camera coordinates into it, so fusing with the poses rebuilds the truth.
 * **stand frame**: the same axes at turntable angle 0, fixed to the room; the tripod camera and
-  the optional occluder live here.
+  the optional room parts (occluder, wall, table, clutter, hand: :mod:`capture.synth.room`)
+  live here.
 * **camera frame**: OpenCV convention (x right, y down, z forward); pixel ``(u, v)`` at depth
   ``z`` back-projects to ``((u - cx) z / fx, (v - cy) z / fy, z)``.
 
@@ -17,13 +18,14 @@ object is at ``Rz(a) p`` in the stand frame, so ``pose = Rz(-a) @ camera_to_stan
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from capture.errors import CaptureError
 from capture.frames import DepthFrame, Intrinsics
+from capture.synth.room import RoomPart, cylinder, room_parts
 from capture.synth.sensor import SensorModel, apply_sensor, check_sensor
 
 Progress = Callable[[str, int, int], None]
@@ -31,10 +33,13 @@ Progress = Callable[[str, int, int], None]
 
 @dataclass(frozen=True)
 class TurntableScene:
-    """The simulated rig: camera on a tripod, object on a rotating disc, optional occluder."""
+    """The simulated rig: camera on a tripod, object on a rotating disc, optional room parts."""
 
     views: int = 36
-    """Frames per revolution, evenly spaced."""
+    """Frames per revolution, evenly spaced (set to ``len(angles)`` when ``angles`` is given)."""
+    angles: tuple[float, ...] | None = None
+    """Turntable angle of each view (degrees), for sparse or irregular sets; None: ``views``
+    angles evenly spaced from ``start_deg``."""
     width: int = 640
     """Image width (pixels)."""
     height: int = 480
@@ -77,10 +82,29 @@ class TurntableScene:
     """Where the pole stands on the way from the turntable axis to the camera (0..1)."""
     occluder_offset: float = 0.03
     """Sideways offset of the pole along the camera's x axis (m)."""
+    wall_distance: float | None = None
+    """A wall behind the turntable, square to the camera's horizontal view, this far behind the
+    turntable axis (m); None: no wall. Mind ``sensor.max_range``: a wall beyond it reads empty."""
+    table_size: tuple[float, float] | None = None
+    """Width (across the view) and depth (along it) of a table top under the turntable, centred
+    on the axis (m); None: no table. Its top is parallel to the disc and larger than it."""
+    table_drop: float = 0.0
+    """How far the table top lies below the disc's bottom face (m); > 0 adds a turntable base
+    (a narrower cylinder) between them."""
+    clutter: int = 0
+    """Boxes and cylinders standing beside the disc (on the table, if any), fixed to the room."""
+    hand: bool = False
+    """A hand (palm and forearm) reaching in from the camera's right, short of the object."""
     sensor: SensorModel = field(default_factory=SensorModel)
     """Noise model of the depth camera."""
     seed: int = 0
     """Seed of the sensor noise when no generator is passed."""
+
+    def __post_init__(self) -> None:
+        if self.angles is not None:
+            angles = tuple(float(a) for a in self.angles)
+            object.__setattr__(self, "angles", angles)
+            object.__setattr__(self, "views", len(angles))
 
 
 def check_scene(scene: TurntableScene) -> None:
@@ -97,6 +121,20 @@ def check_scene(scene: TurntableScene) -> None:
         raise CaptureError(f"scene elevation_deg must be in [-89, 89], got {scene.elevation_deg}")
     if scene.object_size is not None and scene.object_size <= 0:
         raise CaptureError(f"scene object_size must be > 0 or None, got {scene.object_size}")
+    if scene.angles is not None and not all(math.isfinite(a) for a in scene.angles):
+        raise CaptureError("scene angles must be finite numbers (degrees)")
+    if scene.wall_distance is not None and scene.wall_distance <= scene.disc_radius:
+        raise CaptureError(
+            f"scene wall_distance must be beyond the disc ({scene.disc_radius} m), got "
+            f"{scene.wall_distance}"
+        )
+    if scene.table_size is not None and min(scene.table_size) <= 2 * scene.disc_radius:
+        raise CaptureError(
+            f"scene table_size must be larger than the disc (> {2 * scene.disc_radius} m each "
+            f"way), got {scene.table_size}"
+        )
+    if scene.table_drop < 0 or scene.clutter < 0:
+        raise CaptureError("scene table_drop and clutter must be >= 0")
     check_sensor(scene.sensor)
 
 
@@ -138,6 +176,8 @@ def camera_to_stand(scene: TurntableScene) -> np.ndarray:
 
 def turntable_angles(scene: TurntableScene) -> np.ndarray:
     """(N,) float64 turntable angle of each view in degrees, in [0, 360)."""
+    if scene.angles is not None:
+        return np.asarray(scene.angles, dtype=np.float64) % 360.0
     return (scene.start_deg + 360.0 * np.arange(scene.views) / scene.views) % 360.0
 
 
@@ -168,27 +208,6 @@ def _check_mesh(vertices: np.ndarray, faces: np.ndarray) -> None:
         raise CaptureError("mesh faces index vertices that do not exist")
     if not np.all(np.isfinite(vertices)) or np.ptp(vertices, axis=0).max() <= 0:
         raise CaptureError("mesh vertices must be finite and not all equal")
-
-
-def _cylinder(radius: float, z0: float, z1: float, segments: int = 96) -> tuple:
-    """Closed vertical cylinder about the z axis: (vertices (V,3), faces (F,3))."""
-    a = 2 * np.pi * np.arange(segments) / segments
-    ring = np.stack([radius * np.cos(a), radius * np.sin(a)], axis=1)
-    bottom = np.column_stack([ring, np.full(segments, z0)])
-    top = np.column_stack([ring, np.full(segments, z1)])
-    verts = np.vstack([bottom, top, [[0, 0, z0], [0, 0, z1]]])
-    i = np.arange(segments)
-    j = (i + 1) % segments
-    cb, ct = 2 * segments, 2 * segments + 1
-    faces = np.vstack(
-        [
-            np.column_stack([i, j, j + segments]),
-            np.column_stack([i, j + segments, i + segments]),
-            np.column_stack([np.full(segments, cb), j, i]),
-            np.column_stack([np.full(segments, ct), i + segments, j + segments]),
-        ]
-    )
-    return verts, faces
 
 
 def _raycasting_scene(parts: list[tuple[np.ndarray, np.ndarray]]):
@@ -224,8 +243,11 @@ def _pixel_rays(intr: Intrinsics) -> np.ndarray:
 
 _OBJECT_RGB = np.array([0.85, 0.72, 0.55])
 _DISC_RGB = (np.array([0.25, 0.25, 0.28]), np.array([0.75, 0.75, 0.78]))
-_POLE_RGB = np.array([0.2, 0.35, 0.8])
 _BACKGROUND = 30
+_ROOM = -2
+"""Geometry id of room part ``k`` in the rendered id image: ``_ROOM - k``."""
+
+Mesh = tuple[np.ndarray, np.ndarray]
 
 
 def render_turntable(
@@ -254,46 +276,73 @@ def render_turntable(
     faces = np.asarray(faces, dtype=np.int64)
     check_scene(scene)
     _check_mesh(vertices, faces)
-    rng = rng if rng is not None else np.random.default_rng(scene.seed)
     obj = place_on_disc(vertices, scene.object_size)
-    disc = _cylinder(scene.disc_radius, -scene.disc_thickness, 0.0)
-    rotating, (obj_id, disc_id) = _raycasting_scene([(obj, faces), disc])
-    cam_stand = camera_to_stand(scene)
-    fixed = None
-    if scene.occluder:
-        d = cam_stand[:2, 3] * scene.occluder_fraction + cam_stand[:2, 0] * scene.occluder_offset
-        pole_v, pole_f = _cylinder(
-            scene.occluder_radius, -scene.disc_thickness, scene.occluder_height, 24
-        )
-        pole_v = pole_v + np.array([d[0], d[1], 0.0])
-        fixed, _ = _raycasting_scene([(pole_v, pole_f)])
-    return _frames(scene, rng, progress, rotating, obj_id, disc_id, fixed)
+    return render_views(scene, [(obj, faces)], rng, progress)
 
 
-def _frames(scene, rng, progress, rotating, obj_id, disc_id, fixed) -> Iterator[DepthFrame]:
+def render_views(
+    scene: TurntableScene,
+    objects: Sequence[Mesh],
+    rng: np.random.Generator | None = None,
+    progress: Progress | None = None,
+    open_surfaces: bool = False,
+) -> Iterator[DepthFrame]:
+    """Like :func:`render_turntable`, for meshes already in the object frame.
+
+    Args:
+        objects: one (vertices (V, 3), faces (F, 3)) mesh seen in every view, or one per view
+            (e.g. a range scan per view, each registered into the object frame).
+        open_surfaces: the meshes are open sheets (range scans) wound towards their scanner:
+            a ray that meets a sheet from behind reads invalid, as the surface that would have
+            hidden that side is missing.
+    """
+    check_scene(scene)
+    if len(objects) not in (1, scene.views):
+        raise CaptureError(f"need 1 or {scene.views} object meshes, got {len(objects)}")
+    meshes = []
+    for v, f in objects:
+        meshes.append((np.asarray(v, dtype=np.float64), np.asarray(f, dtype=np.int64)))
+        _check_mesh(*meshes[-1])
+    rng = rng if rng is not None else np.random.default_rng(scene.seed)
+    reach = max(float(np.hypot(v[:, 0], v[:, 1]).max()) for v, _ in meshes)
+    parts = room_parts(scene, reach)
+    return _frames(scene, rng, progress, meshes, parts, open_surfaces)
+
+
+def _frames(scene, rng, progress, meshes, parts: list[RoomPart], open_surfaces: bool):
     intr = scene_intrinsics(scene)
     rays_cam = _pixel_rays(intr)
     cam_stand = camera_to_stand(scene)
     unit = scene.sensor.depth_unit
+    disc = cylinder(scene.disc_radius, -scene.disc_thickness, 0.0)
+    room, room_rgb = None, np.array([p.rgb for p in parts]).reshape(-1, 3)
+    if parts:
+        # The room does not move: one cast from the tripod serves every view.
+        fixed, _ = _raycasting_scene([(p.vertices, p.faces) for p in parts])
+        room = _cast(fixed, cam_stand[:3, 3], rays_cam @ cam_stand[:3, :3].T)
+    rotating = None
     for index, (deg, pose) in enumerate(zip(turntable_angles(scene), true_poses(scene))):
+        if rotating is None or len(meshes) > 1:
+            rotating, (obj_id, disc_id) = _raycasting_scene([meshes[index % len(meshes)], disc])
         dirs = rays_cam @ pose[:3, :3].T
         hit = _cast(rotating, pose[:3, 3], dirs)
         t, normal = hit["t_hit"], hit["primitive_normals"]
         gid = hit["geometry_ids"].astype(np.int64)
-        if fixed is not None:
-            dirs_stand = rays_cam @ cam_stand[:3, :3].T
-            pole = _cast(fixed, cam_stand[:3, 3], dirs_stand)
-            nearer = pole["t_hit"] < t
-            t = np.where(nearer, pole["t_hit"], t)
-            gid = np.where(nearer, -2, gid)
-            # Pole normals are in the stand frame: bring them to the object frame like the rays.
-            n_obj = pole["primitive_normals"] @ rot_z(-deg)[:3, :3].T
+        if open_surfaces:
+            behind = (gid == obj_id) & (np.einsum("hwc,hwc->hw", normal, dirs) > 0)
+            t, gid = np.where(behind, np.inf, t), np.where(behind, -1, gid)
+        if room is not None:
+            nearer = room["t_hit"] < t
+            t = np.where(nearer, room["t_hit"], t)
+            gid = np.where(nearer, _ROOM - room["geometry_ids"].astype(np.int64), gid)
+            # Room normals are in the stand frame: bring them to the object frame like the rays.
+            n_obj = room["primitive_normals"] @ rot_z(-deg)[:3, :3].T
             normal = np.where(nearer[..., None], n_obj, normal)
         cos_inc = np.abs(np.einsum("hwc,hwc->hw", normal, dirs)) / np.linalg.norm(dirs, axis=-1)
         raw = apply_sensor(t, cos_inc, scene.sensor, rng)
         color = None
         if scene.color:
-            color = _shade(pose, dirs, t, gid, cos_inc, obj_id, disc_id)
+            color = _shade(pose, dirs, t, gid, cos_inc, obj_id, disc_id, room_rgb)
         yield DepthFrame(
             depth=raw.astype(np.float32) * np.float32(unit),
             intrinsics=intr,
@@ -308,15 +357,17 @@ def _frames(scene, rng, progress, rotating, obj_id, disc_id, fixed) -> Iterator[
             progress("render", index + 1, scene.views)
 
 
-def _shade(pose, dirs, t, gid, cos_inc, obj_id, disc_id) -> np.ndarray:
+def _shade(pose, dirs, t, gid, cos_inc, obj_id, disc_id, room_rgb) -> np.ndarray:
     """(H, W, 3) uint8 colour: headlight Lambert shading, a sector pattern on the disc."""
     shade = (0.25 + 0.75 * cos_inc)[..., None]
     out = np.full((*t.shape, 3), _BACKGROUND / 255.0)
-    is_obj, is_disc, is_pole = gid == obj_id, gid == disc_id, gid == -2
+    is_obj, is_disc, is_room = gid == obj_id, gid == disc_id, (gid <= _ROOM) & np.isfinite(t)
     out[is_obj] = (_OBJECT_RGB * shade)[is_obj]
     pts = pose[:3, 3] + dirs * np.where(np.isfinite(t), t, 0.0)[..., None]
     sector = (np.floor(np.arctan2(pts[..., 1], pts[..., 0]) / (np.pi / 6)) % 2).astype(bool)
     disc_rgb = np.where(sector[..., None], _DISC_RGB[1], _DISC_RGB[0])
     out[is_disc] = (disc_rgb * shade)[is_disc]
-    out[is_pole] = (_POLE_RGB * shade)[is_pole]
+    if is_room.any():
+        part = np.clip(_ROOM - gid, 0, len(room_rgb) - 1)
+        out[is_room] = (room_rgb[part] * shade)[is_room]
     return np.clip(np.rint(out * 255), 0, 255).astype(np.uint8)
