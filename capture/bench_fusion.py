@@ -1,11 +1,17 @@
-"""Benchmark of the fusion stage on synthetic turntable recordings: prints one table.
+"""Benchmark of the fusion stage on turntable recordings with known truth: prints one table.
 
     python -m capture.bench_fusion [--views 36] [--width 640] [--height 480] [--shape blob]
+                                   [--case TEXT ...] [--quick] [--data DIR] [--list]
 
-Each recording is rendered in memory first (not timed), then fused; the table gives the fusion
-time, the mean and 95th-percentile distance of the fused points to the ground-truth mesh
-(Open3D ``RaycastingScene.compute_distance``) and the views' rotation errors against the true
-poses. The budget is 10 s per 36-frame 640x480 recording on a 2-core CPU.
+Each recording is made first (not timed), then fused; the table gives the fusion time, the mean
+and 95th-percentile distance of the fused points to the ground-truth mesh (Open3D
+``RaycastingScene.compute_distance``) and the views' rotation errors against the true poses.
+The first rows are the blob on an empty rig (budget 10 s per 36 frames at 640x480 on a 2-core
+CPU); the rest are issue 37's harder recordings (budget 5 s): a wall, a big table, clutter and
+a hand in the room, 6/8/12 views with and without angles, irregular angles given as nominal
+ones, the Stanford bunny's real range scans (:mod:`capture.synth.stanford`, skipped without
+the data) and librealsense-written files (skipped without ``capture.synth.librealsense``). A
+case whose fusion fails prints its error in its row.
 """
 
 from __future__ import annotations
@@ -13,10 +19,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import importlib
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
+from capture.errors import FusionError
 from capture.frames import DepthFrame
 from capture.fusion import FusedCloud, FusionConfig, fuse
 from capture.synth import (
@@ -29,9 +38,26 @@ from capture.synth import (
 )
 
 BUDGET_S = 10.0
+"""Wall-clock budget of the original cases (36 frames of the 15 cm blob at 0.5 m)."""
+ISSUE_BUDGET_S = 5.0
+"""Issue 37's budget for the harder scenes: 36 frames at 640x480."""
 
 HEAVY_NOISE = SensorModel(noise_sigma0=0.0005, noise_k=0.012, dropout_prob=0.05, flying_prob=0.6)
 """About 3.5 mm depth noise at 0.5 m, 5 % dropouts, many flying pixels."""
+
+RIG = (
+    ("camera_distance", 0.45), ("elevation_deg", 20.0), ("object_size", 0.1),
+    ("disc_radius", 0.06),
+)  # fmt: skip
+"""Issue 37's rig: a 100 mm object on a 120 mm disc, the camera 0.45 m away and 20 degrees up."""
+RIG_SENSOR = SensorModel(depth_unit=0.0001, max_range=4.0)
+"""A D435-like camera in 0.1 mm units, reaching the wall."""
+WALL = (("wall_distance", 1.6),)
+TABLE = (("table_size", (1.2, 0.8)),)
+CLUTTER = (*TABLE, ("clutter", 6))
+ROOM = (*WALL, *TABLE, ("table_drop", 0.03), ("clutter", 6), ("hand", True))
+IRREGULAR = (0.0, 34.0, 90.0, 180.0, 270.0, 315.0)
+NOMINAL = (0.0, 45.0, 90.0, 180.0, 270.0, 315.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,16 +70,61 @@ class Case:
     pose_noise_deg: float = 0.0
     """Per-frame random rotation (1 sigma per axis, about the camera) added to the poses."""
     pose_noise_m: float = 0.0
+    scene: tuple[tuple[str, object], ...] = ()
+    """TurntableScene fields set on top of the command line's (views, size, seed)."""
+    given_angles: tuple[float, ...] | None = None
+    """Angles handed to fusion instead of the true ones (a first guess), one per frame."""
+    source: str = "render"
+    """"render" (in memory), "stanford" (the real scans) or "librealsense-bag" / "-db3"
+    (rendered, written by librealsense, read back by our sources)."""
+
+    @property
+    def budget(self) -> float:
+        return BUDGET_S if not self.scene and self.source == "render" else ISSUE_BUDGET_S
 
 
+def _rig(*extra, views: int | None = None, angles: tuple[float, ...] | None = None):
+    fields = [*RIG, *extra]
+    if views is not None:
+        fields.append(("views", views))
+    if angles is not None:
+        fields.append(("angles", angles))
+    return tuple(fields)
+
+
+_PLAIN = SensorModel()
 CASES = (
-    Case("turntable angles", True, False, SensorModel(), False),
-    Case("no angles (ICP + pose graph)", False, False, SensorModel(), False),
-    Case("exact poses (refined)", False, True, SensorModel(), False),
-    Case("noisy poses 1deg/3mm (refined)", False, True, SensorModel(), False, 1.0, 0.003),
+    Case("turntable angles", True, False, _PLAIN, False),
+    Case("no angles (ICP + pose graph)", False, False, _PLAIN, False),
+    Case("exact poses (refined)", False, True, _PLAIN, False),
+    Case("noisy poses 1deg/3mm (refined)", False, True, _PLAIN, False, 1.0, 0.003),
     Case("heavy noise + occluder, angles", True, False, HEAVY_NOISE, True),
     Case("heavy noise + occluder, no angles", False, False, HEAVY_NOISE, True),
-)
+    Case("wall 1.6 m, angles", True, False, RIG_SENSOR, False, scene=_rig(*WALL)),
+    Case("wall 1.6 m, no angles", False, False, RIG_SENSOR, False, scene=_rig(*WALL)),
+    Case("big table, no angles", False, False, RIG_SENSOR, False, scene=_rig(*TABLE)),
+    Case("table + clutter, no angles", False, False, RIG_SENSOR, False, scene=_rig(*CLUTTER)),
+    Case("room: wall table clutter hand", False, False, RIG_SENSOR, False, scene=_rig(*ROOM)),
+    *(
+        Case(f"{n} views, {'angles' if a else 'no angles'}", a, False, RIG_SENSOR, False,
+             scene=_rig(views=n))
+        for n in (6, 8, 12) for a in (True, False)
+    ),
+    Case("6 irregular, nominal angles", True, False, RIG_SENSOR, False,
+         scene=_rig(angles=IRREGULAR), given_angles=NOMINAL),
+    Case("6 irregular, no angles", False, False, RIG_SENSOR, False, scene=_rig(angles=IRREGULAR)),
+    Case("stanford 6, no angles", False, False, RIG_SENSOR, False, source="stanford"),
+    Case("stanford 6, nominal angles", True, False, RIG_SENSOR, False, source="stanford",
+         given_angles=NOMINAL),
+    Case("librealsense .bag, wall, no angles", False, False, RIG_SENSOR, False,
+         scene=_rig(*WALL), source="librealsense-bag"),
+    Case("librealsense .db3, wall, no angles", False, False, RIG_SENSOR, False,
+         scene=_rig(*WALL), source="librealsense-db3"),
+)  # fmt: skip
+
+
+class UnavailableError(Exception):
+    """A case that cannot run here (no data, no librealsense writer); the row says why."""
 
 
 def truth_distance(fused: FusedCloud, vertices: np.ndarray, faces: np.ndarray,
@@ -86,30 +157,109 @@ def _shake(rng: np.random.Generator, deg: float, metres: float) -> np.ndarray:
 def strip(frames: list[DepthFrame], case: Case, rng: np.random.Generator) -> list[DepthFrame]:
     """The frames as a recording without angles and/or poses (or with noisy ones) gives them."""
     out = []
-    for f in frames:
+    for i, f in enumerate(frames):
         pose = None
         if case.keep_poses:
             pose = f.pose @ _shake(rng, case.pose_noise_deg, case.pose_noise_m)
         angle = f.turntable_deg if case.keep_angles else None
+        if case.keep_angles and case.given_angles is not None:
+            angle = case.given_angles[i]
         out.append(dataclasses.replace(f, turntable_deg=angle, pose=pose, meta={}))
     return out
 
 
-def run_case(case: Case, args: argparse.Namespace, mesh: tuple[np.ndarray, np.ndarray]) -> dict:
+@dataclasses.dataclass(frozen=True)
+class Recording:
+    """What a case fuses and what it is scored against."""
+
+    frames: list[DepthFrame]
+    """With their true angles and poses; :func:`strip` takes away what the case hides."""
+    poses: np.ndarray
+    """(N, 4, 4) true camera-to-object poses."""
+    vertices: np.ndarray
+    """(V, 3) the truth mesh in the object frame."""
+    faces: np.ndarray
+
+
+def _render(case: Case, args: argparse.Namespace, mesh) -> tuple[Recording, TurntableScene]:
     scene = TurntableScene(
         views=args.views, width=args.width, height=args.height, sensor=case.sensor,
         occluder=case.occluder, color=False, seed=args.seed,
     )  # fmt: skip
+    scene = dataclasses.replace(scene, **dict(case.scene))
+    frames = list(render_turntable(*mesh, scene))
+    truth = place_on_disc(mesh[0], scene.object_size)
+    return Recording(frames, true_poses(scene), truth, mesh[1]), scene
+
+
+def _stanford(args: argparse.Namespace, cache: dict) -> Recording:
+    from capture.synth import stanford
+
+    if "stanford" not in cache:
+        if not stanford.has_stanford_data(args.data):
+            where = args.data or stanford.default_data_dir()
+            raise UnavailableError(f"no Stanford scans under {where}")
+        config = stanford.StanfordConfig(width=args.width, height=args.height, color=False,
+                                         sensor=RIG_SENSOR, seed=args.seed)  # fmt: skip
+        rec = stanford.convert(args.data, config)
+        truths = zip(rec.frames, rec.scene.angles, rec.camera_to_object)
+        frames = [dataclasses.replace(f, turntable_deg=a, pose=p) for f, a, p in truths]
+        cache["stanford"] = Recording(frames, rec.camera_to_object, rec.truth_vertices,
+                                      rec.truth_faces)  # fmt: skip
+    return cache["stanford"]
+
+
+def _librealsense(case: Case, args: argparse.Namespace, mesh) -> Recording:
+    """Render, write with librealsense's own recorder, read back with our sources."""
+    try:
+        from capture.synth.librealsense import write_with_librealsense
+    except ImportError as err:
+        raise UnavailableError(f"capture.synth.librealsense not available ({err})") from None
+    from capture.errors import CaptureError
+    from capture.sources import open_source
+
+    rec, scene = _render(case, args, mesh)
+    try:
+        with tempfile.TemporaryDirectory(prefix="bench-fusion-") as tmp:
+            path = Path(tmp) / f"scan.{case.source.rsplit('-', 1)[1]}"
+            written = write_with_librealsense(rec.frames, path, scene.sensor.depth_unit) or path
+            with open_source(written) as src:
+                frames = list(src.frames())
+    except CaptureError as err:
+        raise UnavailableError(f"librealsense recording failed: {err}") from None
+    if len(frames) != len(rec.frames):
+        got = f"{len(frames)} of {len(rec.frames)}"
+        raise UnavailableError(f"librealsense recording holds {got} frames")
+    frames = [dataclasses.replace(f, turntable_deg=t.turntable_deg, pose=t.pose)
+              for f, t in zip(frames, rec.frames)]  # fmt: skip
+    return dataclasses.replace(rec, frames=frames)
+
+
+def recording(case: Case, args: argparse.Namespace, mesh, cache: dict) -> Recording:
+    """The case's :class:`Recording`; :class:`UnavailableError` when it cannot be made here."""
+    if case.source == "stanford":
+        return _stanford(args, cache)
+    if case.source.startswith("librealsense-"):
+        return _librealsense(case, args, mesh)
+    return _render(case, args, mesh)[0]
+
+
+def run_case(case: Case, args: argparse.Namespace, mesh: tuple[np.ndarray, np.ndarray],
+             cache: dict | None = None) -> dict:  # fmt: skip
+    """Fuse one case; a row dict, with ``error`` set (and no figures) when fusion fails."""
     t0 = time.perf_counter()
+    rec = recording(case, args, mesh, {} if cache is None else cache)
     rng = np.random.default_rng(args.seed)
-    frames = strip(list(render_turntable(*mesh, scene)), case, rng)
+    frames = strip(rec.frames, case, rng)
     render_s = time.perf_counter() - t0
-    poses = true_poses(scene)
     t0, c0 = time.perf_counter(), time.process_time()
-    fused = fuse(frames, FusionConfig(points_target=args.points), true_poses=poses)
+    try:
+        fused = fuse(frames, FusionConfig(points_target=args.points), true_poses=rec.poses)
+    except FusionError as err:
+        return {"case": case.name, "error": f"FusionError: {err}",
+                "fuse_s": time.perf_counter() - t0}  # fmt: skip
     fuse_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
-    vertices = place_on_disc(mesh[0], scene.object_size)
-    dist = truth_distance(fused, vertices, mesh[1], poses[0])
+    dist = truth_distance(fused, rec.vertices, rec.faces, rec.poses[fused.reference])
     errors = [v.rotation_error_deg for v in fused.views if v.rotation_error_deg is not None]
     return {
         "case": case.name,
@@ -130,7 +280,7 @@ def run_case(case: Case, args: argparse.Namespace, mesh: tuple[np.ndarray, np.nd
 
 
 COLUMNS = (
-    ("recording", -34, ("case", "<34")),
+    ("recording", -36, ("case", "<36")),
     ("mode", -9, ("mode", "<9")),
     ("fuse s", 6, ("fuse_s", "6.2f")),
     ("cpu s", 5, ("cpu_s", "5.1f")),
@@ -146,6 +296,12 @@ COLUMNS = (
 """(title, width (negative: left-aligned), (result key, format)) of each table column."""
 
 
+def _selected(cases: tuple[Case, ...], names: list[str] | None) -> list[Case]:
+    if not names:
+        return list(cases)
+    return [c for c in cases if any(n.lower() in c.name.lower() for n in names)]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--views", type=int, default=36)
@@ -154,31 +310,51 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--points", type=int, default=2500)
     parser.add_argument("--shape", choices=("blob", "superquadric"), default="blob")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--case", action="append", metavar="TEXT",
+                        help="run the cases whose name holds TEXT (repeatable)")  # fmt: skip
+    parser.add_argument("--quick", action="store_true", help="320x240 images, a quick look")
+    parser.add_argument("--data", type=Path, help="benchmark data folder (Stanford scans)")
+    parser.add_argument("--list", action="store_true", help="list the cases and stop")
     args = parser.parse_args(argv)
+    if args.quick:
+        args.width, args.height = 320, 240
+    cases = _selected(CASES, args.case)
+    if args.list or not cases:
+        print("\n".join(c.name for c in CASES))
+        return 0 if args.list else 1
     mesh = shapes.blob() if args.shape == "blob" else shapes.superquadric()
     # Imported before the clock starts, as a pipeline run has them loaded already.
     for name in ("open3d", "scipy.ndimage", "scipy.sparse.linalg", "scipy.spatial"):
         importlib.import_module(name)
     print(
         f"fusion benchmark: {args.views} views {args.width}x{args.height}, shape {args.shape} "
-        f"(15 cm, camera at 0.5 m), budget {BUDGET_S:.0f} s"
+        f"(15 cm, camera at 0.5 m), budget {BUDGET_S:.0f} s; issue-37 rows: 10 cm on a 12 cm "
+        f"disc, camera 0.45 m, 20 deg up, 0.1 mm units, budget {ISSUE_BUDGET_S:.0f} s"
     )
     header = " ".join(f"{title:>{width}}" if width > 0 else f"{title:{-width}}"
                       for title, width, _ in COLUMNS)  # fmt: skip
     print(header + "  steps (s)")
     print("-" * (len(header) + 11))
     slow = False
-    for case in CASES:
-        r = run_case(case, args, mesh)
+    cache: dict = {}
+    for case in cases:
+        try:
+            r = run_case(case, args, mesh, cache)
+        except UnavailableError as why:
+            print(f"{case.name:<{-COLUMNS[0][1]}} skipped: {why}", flush=True)
+            continue
+        if "error" in r:
+            print(f"{case.name:<{-COLUMNS[0][1]}} {r['error']} ({r['fuse_s']:.1f} s)", flush=True)
+            continue
         steps = " ".join(f"{k}={v:.1f}" for k, v in r["seconds"].items() if k != "total")
-        slow |= r["fuse_s"] > BUDGET_S
+        slow |= r["fuse_s"] > case.budget
         row = " ".join(format(r[key], spec) for _, _, (key, spec) in COLUMNS)
         print(row + "  " + steps, flush=True)
     print(
         "fuse s: wall clock; cpu s: this process's CPU time (all threads); rotation errors in "
         "degrees; distances to the ground-truth mesh; zmin: lowest point above the disc"
     )
-    print("over budget" if slow else f"all within {BUDGET_S:.0f} s")
+    print("over budget" if slow else "all within budget")
     return 1 if slow else 0
 
 
