@@ -52,6 +52,8 @@ RIG = (
 """Issue 37's rig: a 100 mm object on a 120 mm disc, the camera 0.45 m away and 20 degrees up."""
 RIG_SENSOR = SensorModel(depth_unit=0.0001, max_range=4.0)
 """A D435-like camera in 0.1 mm units, reaching the wall."""
+SCAN_SENSOR = SensorModel.ideal(depth_unit=0.0001)
+"""The Stanford scans carry their scanner's noise: the camera only quantises."""
 WALL = (("wall_distance", 1.6),)
 TABLE = (("table_size", (1.2, 0.8)),)
 CLUTTER = (*TABLE, ("clutter", 6))
@@ -113,8 +115,8 @@ CASES = (
     Case("6 irregular, nominal angles", True, False, RIG_SENSOR, False,
          scene=_rig(angles=IRREGULAR), given_angles=NOMINAL),
     Case("6 irregular, no angles", False, False, RIG_SENSOR, False, scene=_rig(angles=IRREGULAR)),
-    Case("stanford 6, no angles", False, False, RIG_SENSOR, False, source="stanford"),
-    Case("stanford 6, nominal angles", True, False, RIG_SENSOR, False, source="stanford",
+    Case("stanford 6, no angles", False, False, SCAN_SENSOR, False, source="stanford"),
+    Case("stanford 6, nominal angles", True, False, SCAN_SENSOR, False, source="stanford",
          given_angles=NOMINAL),
     Case("librealsense .bag, wall, no angles", False, False, RIG_SENSOR, False,
          scene=_rig(*WALL), source="librealsense-bag"),
@@ -192,21 +194,21 @@ def _render(case: Case, args: argparse.Namespace, mesh) -> tuple[Recording, Turn
     return Recording(frames, true_poses(scene), truth, mesh[1]), scene
 
 
-def _stanford(args: argparse.Namespace, cache: dict) -> Recording:
+def _stanford(case: Case, args: argparse.Namespace, cache: dict) -> Recording:
     from capture.synth import stanford
 
-    if "stanford" not in cache:
+    key = ("stanford", case.sensor)
+    if key not in cache:
         if not stanford.has_stanford_data(args.data):
             where = args.data or stanford.default_data_dir()
             raise UnavailableError(f"no Stanford scans under {where}")
         config = stanford.StanfordConfig(width=args.width, height=args.height, color=False,
-                                         sensor=RIG_SENSOR, seed=args.seed)  # fmt: skip
+                                         sensor=case.sensor, seed=args.seed)  # fmt: skip
         rec = stanford.convert(args.data, config)
         truths = zip(rec.frames, rec.scene.angles, rec.camera_to_object)
         frames = [dataclasses.replace(f, turntable_deg=a, pose=p) for f, a, p in truths]
-        cache["stanford"] = Recording(frames, rec.camera_to_object, rec.truth_vertices,
-                                      rec.truth_faces)  # fmt: skip
-    return cache["stanford"]
+        cache[key] = Recording(frames, rec.camera_to_object, rec.truth_vertices, rec.truth_faces)
+    return cache[key]
 
 
 def _librealsense(case: Case, args: argparse.Namespace, mesh) -> Recording:
@@ -238,7 +240,7 @@ def _librealsense(case: Case, args: argparse.Namespace, mesh) -> Recording:
 def recording(case: Case, args: argparse.Namespace, mesh, cache: dict) -> Recording:
     """The case's :class:`Recording`; :class:`UnavailableError` when it cannot be made here."""
     if case.source == "stanford":
-        return _stanford(args, cache)
+        return _stanford(case, args, cache)
     if case.source.startswith("librealsense-"):
         return _librealsense(case, args, mesh)
     return _render(case, args, mesh)[0]

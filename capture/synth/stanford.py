@@ -202,8 +202,8 @@ def fit_turntable(world_from_scan: np.ndarray, tolerance: float = 0.002) -> Turn
     motions = np.linalg.inv(np.asarray(world_from_scan, dtype=np.float64))
     rotvecs = Rotation.from_matrix(motions[:, :3, :3]).as_rotvec()
     keep = np.linalg.norm(rotvecs, axis=1) > math.radians(5.0)
-    if keep.sum() < 2:
-        raise CaptureError("a turntable fit needs at least two views turned by > 5 degrees")
+    if not keep.any():
+        raise CaptureError("a turntable fit needs a view turned by more than 5 degrees")
     while True:
         signs = np.where(rotvecs[keep] @ UP_HINT < 0, -1.0, 1.0)
         axis = (rotvecs[keep] * signs[:, None]).sum(axis=0)
@@ -251,6 +251,9 @@ class StanfordConfig:
     color: bool = True
     seconds_per_view: float = 0.5
     seed: int = 0
+    room: tuple[tuple[str, object], ...] = ()
+    """Further :class:`TurntableScene` fields, e.g. ``(("wall_distance", 1.6),)`` to put the
+    real scans in front of a wall (raise ``sensor.max_range`` to see it)."""
 
 
 @dataclass(frozen=True)
@@ -324,6 +327,7 @@ def convert(data_dir: str | Path | None = None, config: StanfordConfig | None = 
         sensor=config.sensor,
         seed=config.seed,
     )
+    scene = replace(scene, **dict(config.room))
     rendered = render_views(scene, objects, open_surfaces=True)
     frames = tuple(replace(f, turntable_deg=None, pose=None) for f in rendered)
     nominal = tuple(NOMINAL_DEG[SCANS.index(n)] if n in SCANS else math.nan for n in names)

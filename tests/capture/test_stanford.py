@@ -6,6 +6,8 @@ reader and the fit are also checked on small inputs made here.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import open3d as o3d
 import pytest
@@ -14,6 +16,7 @@ from scipy.spatial.transform import Rotation
 from capture.errors import CaptureError
 from capture.sources import open_source
 from capture.synth.render import true_poses
+from capture.synth.sensor import SensorModel
 from capture.synth.stanford import (
     NOMINAL_DEG,
     SCAN_DIR,
@@ -199,3 +202,14 @@ def test_recording_round_trips_with_its_truth(stanford, tmp_path):
     np.testing.assert_allclose(truth.vertices, stanford.truth_vertices)
     np.testing.assert_allclose((-truth.turntable_deg) % 360, [0, 34.3, 90.2, 180.1, 270, 314.8],
                                atol=0.2)  # fmt: skip
+
+
+@needs_data
+def test_the_scans_can_stand_in_a_room():
+    sensor = SensorModel.ideal(depth_unit=0.0001)
+    config = StanfordConfig(width=64, height=48, color=False, room=(("wall_distance", 1.0),),
+                            sensor=replace(sensor, max_range=3.0))  # fmt: skip
+    rec = convert(DATA, config, names=("bun000", "bun090"))
+    assert rec.scene.wall_distance == 1.0 and len(rec.frames) == 2
+    # Above the disc's horizon, the wall: about 1.4 m away along the view.
+    assert np.all(rec.frames[0].depth[:4] > 1.2)
