@@ -17,6 +17,9 @@ class FusionConfig:
     """Ignore pixels nearer than this (m); None: no limit."""
     max_depth: float | None = None
     """Ignore pixels farther than this (m); None: no limit."""
+    roi: tuple[int, int, int, int] | None = None
+    """Pixel region of interest (x0, y0, x1, y1), end-exclusive; None: the whole image. Pixels
+    outside are ignored, and the object is looked for nearest the region's middle."""
     edge_jump: float = 0.012
     """Drop pixels whose depth differs from a 4-neighbour's by more than this (m): flying pixels."""
     view_voxel: float = 0.002
@@ -138,6 +141,12 @@ def _check_config(config: FusionConfig) -> None:
         raise FusionError(
             f"fusion min_depth {config.min_depth} must be below max_depth {config.max_depth}"
         )
+    if config.roi is not None:
+        roi = tuple(config.roi)
+        if len(roi) != 4 or not all(isinstance(v, int) and v >= 0 for v in roi):
+            raise FusionError(f"fusion roi must be 4 integers x0,y0,x1,y1 >= 0, got {config.roi}")
+        if roi[2] <= roi[0] or roi[3] <= roi[1]:
+            raise FusionError(f"fusion roi x1,y1 must exceed x0,y0, got {config.roi}")
     if config.turntable_direction not in ("auto", "ccw", "cw"):
         raise FusionError(
             f"fusion turntable_direction must be 'auto', 'ccw' or 'cw', "

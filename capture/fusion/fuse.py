@@ -17,6 +17,7 @@ from capture.fusion.config import FusionConfig
 from capture.fusion.merge import merge_views
 from capture.fusion.posegraph import pose_graph_registration
 from capture.fusion.refine import refine_rigid
+from capture.fusion.scene import find_support
 from capture.fusion.register import (
     Registration,
     ViewCloud,
@@ -134,6 +135,26 @@ def _check_frame(frame: object, position: int) -> DepthFrame:
     return frame
 
 
+def _roi_mask(shape: tuple[int, ...], roi: tuple[int, int, int, int]) -> np.ndarray:
+    """(H, W) bool: the pixels inside the region of interest (x0, y0, x1, y1)."""
+    h, w = shape
+    x0, y0, x1, y1 = roi
+    if x0 >= w or y0 >= h:
+        raise FusionError(f"region of interest {roi} lies outside the {w}x{h} image")
+    mask = np.zeros((h, w), dtype=bool)
+    mask[y0:y1, x0:x1] = True
+    return mask
+
+
+def _centre_pixel(intrinsics, roi: tuple[int, int, int, int] | None) -> np.ndarray:
+    """(2,) the pixel the object is looked for nearest: the image's or the region's middle."""
+    if roi is None:
+        return np.array([(intrinsics.width - 1) / 2.0, (intrinsics.height - 1) / 2.0])
+    x0, y0, x1, y1 = roi
+    return np.array([(x0 + min(x1, intrinsics.width) - 1) / 2.0,
+                     (y0 + min(y1, intrinsics.height) - 1) / 2.0])  # fmt: skip
+
+
 class _Views:
     """Accumulates the object points of each view; holds no depth image."""
 
@@ -149,6 +170,8 @@ class _Views:
         self.no_depth = 0
         self._ray_cache: tuple[object, np.ndarray] | None = None
         self.pixel_noise = 0.0
+        self.first_hint: np.ndarray | None = None
+        self.planes_seen = 0
 
     def _rays(self, frame: DepthFrame) -> np.ndarray:
         if self._ray_cache is None or self._ray_cache[0] != frame.intrinsics:
@@ -159,6 +182,8 @@ class _Views:
         cfg = self.config
         depth = _check_depth(frame.depth, frame.intrinsics)
         valid = valid_depth_mask(depth, cfg.min_depth, cfg.max_depth, cfg.edge_jump)
+        if cfg.roi is not None:
+            valid &= _roi_mask(depth.shape, cfg.roi)
         n_valid = int(np.count_nonzero(valid))
         if n_valid == 0:
             self.no_depth += 1
@@ -184,7 +209,9 @@ class _Views:
         rays = self._rays(frame)
         camera = initial[:3, 3]
         if self.plane is None:
-            self._find_plane(backproject(depth, frame.intrinsics, rays=rays, mask=valid), initial)
+            pixels = np.argwhere(valid)[:, ::-1].astype(np.float64)  # (u, v), row-major order
+            self._find_plane(backproject(depth, frame.intrinsics, rays=rays, mask=valid), pixels,
+                             _centre_pixel(frame.intrinsics, cfg.roi), initial)  # fmt: skip
         elif self.mode == "poses":
             initial = self._level(backproject(depth, frame.intrinsics, rays=rays, mask=valid),
                                   initial)  # fmt: skip
@@ -204,8 +231,8 @@ class _Views:
         if self.centre2d is not None:
             near = np.linalg.norm(coords - self.centre2d, axis=1) < cfg.max_radius
             pts, coords = pts[near], coords[near]
-        blob = footprint_component(coords, cfg.component_cell, cfg.component_min_points,
-                                   self.centre2d)  # fmt: skip
+        hint = self.centre2d if self.centre2d is not None else self.first_hint
+        blob = footprint_component(coords, cfg.component_cell, cfg.component_min_points, hint)
         pts = pts[blob]
         if len(pts) < cfg.min_view_points:
             log.info("frame %d: %d object points left after the crops: skipped", position, len(pts))
@@ -251,19 +278,28 @@ class _Views:
         fix[:3, 3] -= (self.plane.heights(pivot[None])[0]) * self.plane.normal
         return fix @ initial
 
-    def _find_plane(self, raw: np.ndarray, initial: np.ndarray) -> None:
-        """The disc plane (and rim) from the first view's points ``raw`` (N, 3), camera frame."""
+    def _find_plane(
+        self, raw: np.ndarray, pixels: np.ndarray, centre_px: np.ndarray, initial: np.ndarray
+    ) -> None:
+        """The disc plane (and rim) from the first view's points ``raw`` (N, 3), camera frame.
+
+        pixels: (N, 2) their pixel coordinates; centre_px: (2,) where the object is expected.
+        """
         cfg = self.config
         pts = _transform(raw, initial)
-        coarse = _voxel(pts, cfg.plane_voxel)
-        self.plane, inliers = fit_plane(
-            coarse, cfg.plane_distance, cfg.plane_iterations, initial[:3, 3]
-        )
+        support = find_support(pts, pixels, centre_px, initial[:3, 3], cfg)
+        self.plane = support.plane
+        self.planes_seen = support.candidates
+        self.first_hint = np.median(support.footprint, axis=0)
         self.clearance = max(cfg.plane_clearance, 3.0 * self.plane.noise)
-        self.disc = disc_circle(self.plane.to_2d(coarse[inliers]))
-        # Single pixels' noise on the disc: 1.4826 MAD of their heights near the plane.
-        h = self.plane.heights(pts[:: max(1, len(pts) // 50000)])
-        near = h[np.abs(h) < 3.0 * cfg.plane_distance]
+        self.disc = disc_circle(self.plane.to_2d(support.inliers))
+        # Single pixels' noise on the disc: 1.4826 MAD of their heights near the plane, around
+        # the object only (a wall or the floor crossing the plane far away is no disc).
+        sample = pts[:: max(1, len(pts) // 50000)]
+        h = self.plane.heights(sample)
+        reach = np.linalg.norm(self.plane.to_2d(sample) - self.first_hint, axis=1)
+        radius = float(np.max(np.linalg.norm(support.footprint - self.first_hint, axis=1)))
+        near = h[(np.abs(h) < 3.0 * cfg.plane_distance) & (reach < max(2.0 * radius, 0.05))]
         self.pixel_noise = float(1.4826 * np.median(np.abs(near))) if len(near) else 0.0
         if cfg.adapt_to_noise:
             self.config = adapted(cfg, self.pixel_noise)
@@ -421,6 +457,7 @@ def fuse(
         "mode": acc.mode,
         "unit": "m",
         "plane_normal": plane.normal.tolist(),
+        "planes_in_first_view": acc.planes_seen,
         "plane_noise_m": plane.noise,
         "plane_clearance_m": acc.clearance,
         "depth_noise_m": acc.pixel_noise,
