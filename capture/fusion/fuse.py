@@ -17,13 +17,13 @@ from capture.fusion.config import FusionConfig
 from capture.fusion.merge import merge_views
 from capture.fusion.posegraph import pose_graph_registration
 from capture.fusion.refine import refine_rigid
-from capture.fusion.scene import find_support
 from capture.fusion.register import (
     Registration,
     ViewCloud,
     evaluate_pair,
     turntable_registration,
 )
+from capture.fusion.scene import find_support
 from capture.fusion.turntable import (
     Plane,
     axis_from_motions,

@@ -163,7 +163,7 @@ def test_all_invalid_depth() -> None:
 def test_only_the_disc_leaves_too_few_points() -> None:
     flat = TurntableScene(views=3, width=160, height=120, color=False, object_size=0.001)
     v, f = blob(subdivisions=2)
-    with pytest.raises(FusionError, match="too few object points|no object standing"):
+    with pytest.raises(FusionError, match=r"too few object points|no object standing"):
         fuse(render_turntable(v, f, flat))
 
 
