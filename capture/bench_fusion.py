@@ -118,8 +118,6 @@ CASES = (
     Case("stanford 6, no angles", False, False, SCAN_SENSOR, False, source="stanford"),
     Case("stanford 6, nominal angles", True, False, SCAN_SENSOR, False, source="stanford",
          given_angles=NOMINAL),
-    Case("librealsense .bag, wall, no angles", False, False, RIG_SENSOR, False,
-         scene=_rig(*WALL), source="librealsense-bag"),
     Case("librealsense .db3, wall, no angles", False, False, RIG_SENSOR, False,
          scene=_rig(*WALL), source="librealsense-db3"),
 )  # fmt: skip
@@ -256,7 +254,10 @@ def run_case(case: Case, args: argparse.Namespace, mesh: tuple[np.ndarray, np.nd
     render_s = time.perf_counter() - t0
     t0, c0 = time.perf_counter(), time.process_time()
     try:
-        fused = fuse(frames, FusionConfig(points_target=args.points), true_poses=rec.poses)
+        # Given angles are a user's first guess (as --angles gives them), not a rig's record.
+        config = FusionConfig(points_target=args.points,
+                              trust_angles=case.given_angles is None)  # fmt: skip
+        fused = fuse(frames, config, true_poses=rec.poses)
     except FusionError as err:
         return {"case": case.name, "error": f"FusionError: {err}",
                 "fuse_s": time.perf_counter() - t0}  # fmt: skip

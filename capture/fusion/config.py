@@ -68,8 +68,14 @@ class FusionConfig:
     """Final correspondence distance of point-to-plane ICP (m); a coarse pass uses 2.5x this."""
     icp_iterations: int = 30
     """Iterations of each ICP pass."""
-    max_step_deg: float = 45.0
-    """ICP mode: largest turn between neighbouring views searched for the initial guess."""
+    max_step_deg: float = 180.0
+    """ICP mode: largest turn between neighbouring views searched for the initial guess (180:
+    the whole circle, for sparse scans whose views may be up to a quarter turn apart or more)."""
+    trust_angles: bool = True
+    """Recorded turntable angles are exact (a stepper rig): registration only locates the axis.
+    False (angles given by hand, a timed rig): they are a first guess that ICP refines."""
+    angle_window_deg: float = 20.0
+    """Angles taken as a first guess: how far each turn is searched around the one they give."""
     scan_step_deg: float = 3.0
     """ICP mode: angular step of that search."""
     loop_closure_deg: float = 20.0
@@ -106,8 +112,8 @@ def _check_config(config: FusionConfig) -> None:
     positive = (
         "view_voxel", "register_voxel", "plane_voxel", "plane_distance", "max_height",
         "max_radius", "component_cell", "icp_distance", "max_step_deg", "axis_pair_deg",
-        "scan_step_deg", "merge_voxel", "outlier_std", "edge_jump", "pose_prior_deg",
-        "pose_prior_m", "level_window", "level_max_deg",
+        "scan_step_deg", "angle_window_deg", "merge_voxel", "outlier_std", "edge_jump",
+        "pose_prior_deg", "pose_prior_m", "level_window", "level_max_deg",
     )  # fmt: skip
     for name in positive:
         value = getattr(config, name)

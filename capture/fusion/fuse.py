@@ -21,6 +21,7 @@ from capture.fusion.register import (
     Registration,
     ViewCloud,
     evaluate_pair,
+    sample_rows,
     turntable_registration,
 )
 from capture.fusion.scene import find_support
@@ -29,15 +30,22 @@ from capture.fusion.turntable import (
     axis_from_motions,
     disc_circle,
     fit_plane,
+    fit_plane_lsq,
     footprint_component,
     output_transform,
     rotation_angle_deg,
     rotation_between,
 )
+from capture.fusion.visibility import reduced_view
 
 log = logging.getLogger(__name__)
 
 Progress = Callable[[str, int, int], None]
+
+_MIN_NOISE = 0.0005
+"""Floor (m) of the depth noise assumed when picking disc pixels (quantised ideal cameras)."""
+_DISC_SAMPLES = 4000
+"""Disc pixels kept per view for levelling the plane."""
 
 MIN_POINTS = 100
 """A fused cloud with fewer points than this is not worth handing on."""
@@ -122,7 +130,7 @@ def adapted(config: FusionConfig, noise: float) -> FusionConfig:
 def _mode(frame: DepthFrame, config: FusionConfig) -> str:
     if config.use_poses and frame.pose is not None:
         return "poses"
-    if config.use_turntable and frame.turntable_deg is not None:
+    if config.use_turntable and config.trust_angles and frame.turntable_deg is not None:
         return "turntable"
     return "icp"
 
@@ -172,6 +180,8 @@ class _Views:
         self.pixel_noise = 0.0
         self.first_hint: np.ndarray | None = None
         self.planes_seen = 0
+        self.disc_points: list[np.ndarray] = []
+        self.disc_reach = 0.0
 
     def _rays(self, frame: DepthFrame) -> np.ndarray:
         if self._ray_cache is None or self._ray_cache[0] != frame.intrinsics:
@@ -182,8 +192,9 @@ class _Views:
         cfg = self.config
         depth = _check_depth(frame.depth, frame.intrinsics)
         valid = valid_depth_mask(depth, cfg.min_depth, cfg.max_depth, cfg.edge_jump)
+        seen = valid
         if cfg.roi is not None:
-            valid &= _roi_mask(depth.shape, cfg.roi)
+            valid = valid & _roi_mask(depth.shape, cfg.roi)
         n_valid = int(np.count_nonzero(valid))
         if n_valid == 0:
             self.no_depth += 1
@@ -220,9 +231,12 @@ class _Views:
         # only object pixels are back-projected; the exact cut is made on averaged points.
         n_cam = initial[:3, :3].T @ self.plane.normal
         d_cam = float(self.plane.normal @ camera) + self.plane.offset
-        h = depth * (rays @ n_cam.astype(np.float32)) + np.float32(d_cam)
+        h_img = depth * (rays @ n_cam.astype(np.float32)) + np.float32(d_cam)
         with np.errstate(invalid="ignore"):
-            keep = valid & (h > 0.5 * self.clearance) & (h < cfg.max_height)
+            keep = valid & (h_img > 0.5 * self.clearance) & (h_img < cfg.max_height)
+            disc_band = valid & (np.abs(h_img) < self._disc_band())
+        if self.mode != "poses" and self.centre2d is not None:
+            self._sample_disc(depth, frame, rays, disc_band)
         pts = _transform(backproject(depth, frame.intrinsics, rays=rays, mask=keep), initial)
         pts = _voxel(pts, cfg.view_voxel)
         h = self.plane.heights(pts)
@@ -239,14 +253,55 @@ class _Views:
             return
         if self.centre2d is None:
             self.centre2d = self._first_centre(coords[blob])
+            if self.mode != "poses":
+                self._sample_disc(depth, frame, rays, disc_band)
         reg_pts, reg_nrm = _registration_copy(pts, camera, cfg.register_voxel)
         sights = camera - pts
         sights /= np.linalg.norm(sights, axis=1, keepdims=True)
         angle = None if frame.turntable_deg is None else float(frame.turntable_deg)
+        sight = reduced_view(depth, seen, frame.intrinsics, initial)
         self.views.append(
             ViewCloud(position, frame.index, pts, sights.astype(np.float32), reg_pts, reg_nrm,
-                      initial, angle)
+                      initial, angle, sight)
         )  # fmt: skip
+
+    def _disc_band(self) -> float:
+        """Half-width (m) of the band about the plane whose pixels are taken as the disc's."""
+        return 2.5 * max(self.pixel_noise, _MIN_NOISE)
+
+    def _sample_disc(self, depth, frame: DepthFrame, rays, band: np.ndarray) -> None:
+        """Keep a sample of this view's disc pixels (a fixed camera sees the same disc plane)."""
+        pts = backproject(depth, frame.intrinsics, rays=rays, mask=band).astype(np.float64)
+        reach = np.linalg.norm(self.plane.to_2d(pts) - self.centre2d, axis=1)
+        pts = pts[reach < self.disc_reach]
+        self.disc_points.append(sample_rows(pts, _DISC_SAMPLES))
+
+    def level_disc(self) -> Plane:
+        """The disc plane refitted to the disc pixels of every view (fixed-camera modes).
+
+        One view's disc is a thin ring beside the object, and its fit tilts by tenths of a
+        degree; the same plane seen in every view averages that away. Returns the plane (the
+        old one when too few disc pixels were kept) and moves ``centre2d`` onto it.
+        """
+        pts = np.concatenate(self.disc_points) if self.disc_points else np.zeros((0, 3))
+        if len(pts) < 100:
+            return self.plane
+        old = self.plane
+        for _ in range(2):
+            normal, offset = fit_plane_lsq(pts)
+            if normal @ old.normal < 0:
+                normal, offset = -normal, -offset
+            resid = pts @ normal + offset
+            pts = pts[np.abs(resid) < 2.5 * 1.4826 * float(np.median(np.abs(resid))) + 1e-5]
+        rms = float(np.sqrt(np.mean((pts @ normal + offset) ** 2)))
+        plane = Plane(normal=normal, offset=offset, noise=rms)
+        centre = old.from_2d(self.centre2d)
+        centre = centre - plane.heights(centre[None])[0] * plane.normal
+        self.centre2d = plane.to_2d(centre[None])[0]
+        self.plane = plane
+        log.info("disc levelled over %d views: tilted %.3f deg", len(self.disc_points),
+                 math.degrees(math.acos(min(1.0, float(normal @ old.normal)))))  # fmt: skip
+        return plane
 
     def _level(self, raw: np.ndarray, initial: np.ndarray) -> np.ndarray:
         """Correct a recorded pose so that this view's own disc plane lies on the common one.
@@ -312,10 +367,13 @@ class _Views:
         ``max_radius`` (a table in the plane would make a huge, wrong circle).
         """
         middle = np.median(footprint, axis=0)
+        self.disc_reach = float(np.max(np.linalg.norm(footprint - middle, axis=1))) + 0.02
         if self.disc is not None:
             centre, radius, rms = self.disc
             on_disc = np.mean(np.linalg.norm(footprint - centre, axis=1) < radius)
             if radius <= self.config.max_radius and rms < 0.1 * radius and on_disc > 0.9:
+                # Off the rim by two voxels: its edge and side would tilt the fit.
+                self.disc_reach = max(radius - 2.0 * self.config.plane_voxel, 0.5 * radius)
                 return centre
             log.info("disc rim fit rejected (radius %.3f m, rms %.4f m): using the footprint",
                      radius, rms)  # fmt: skip
@@ -417,7 +475,7 @@ def fuse(
             f"too few object points in every one of {read} frames after removing the turntable "
             f"plane and clutter (< {config.min_view_points} per view)"
         )
-    plane = acc.plane
+    plane = acc.plane if acc.mode == "poses" else acc.level_disc()
     views = acc.views
     config = acc.config  # adapted to the noise seen on the disc
     centre = plane.from_2d(acc.centre2d)

@@ -25,46 +25,83 @@ from capture.fusion.turntable import (
     rotation_about_axis,
     signed_turn_deg,
 )
+from capture.fusion.visibility import turn_scores
 
 log = logging.getLogger(__name__)
 
-_SCAN_SAMPLES = 300
-"""Points of the source view scored per candidate turn: enough to rank turns, cheap to query."""
+_SCAN_SAMPLES = 400
+"""Points of each view scored per candidate turn: enough to rank turns, cheap to project."""
 
 
 class _Scanner:
-    """Turn searches between views about the first-guess axis (see :func:`scan_turn`)."""
+    """Turn searches between views about the first-guess axis, scored by what the cameras saw.
 
-    def __init__(self, views: list[ViewCloud], plane: Plane, centre: np.ndarray, cap: float):
+    A candidate turn lays one view's points into the other's depth image and back (see
+    :func:`capture.fusion.visibility.turn_scores`); views without a depth image fall back to
+    the mean capped nearest-neighbour distance (:func:`scan_turn`).
+    """
+
+    def __init__(self, views: list[ViewCloud], plane: Plane, centre: np.ndarray,
+                 config: FusionConfig) -> None:  # fmt: skip
         from scipy.spatial import cKDTree
 
+        self.views = views
         self.trees = [cKDTree(v.reg_points) for v in views]
         self.samples = [sample_rows(v.reg_points, _SCAN_SAMPLES) for v in views]
-        self.centre, self.normal, self.cap = centre, plane.normal, cap
+        self.centre, self.normal = centre, plane.normal
+        self.cap = config.icp_distance
+        self.surface, self.free = 1.5 * config.icp_distance, 2.5 * config.icp_distance
+
+    def scores(self, source: int, target: int, angles: np.ndarray) -> np.ndarray:
+        """(A,) how well each turn (degrees) lays view ``source`` onto ``target`` (high: well)."""
+        s, t = self.views[source], self.views[target]
+        if s.sight is None or t.sight is None:
+            return -np.array([scan_turn(self.samples[source], self.trees[target], self.centre,
+                                        self.normal, np.array([a]), self.cap)[1]
+                              for a in angles])  # fmt: skip
+        args = (self.centre, self.normal)
+        there = turn_scores(self.samples[source], t.sight, *args, angles, self.surface, self.free)
+        back = turn_scores(self.samples[target], s.sight, *args, -angles, self.surface, self.free)
+        return there + back
 
     def best(self, source: int, target: int, angles: np.ndarray) -> float:
         """The turn (degrees) among ``angles`` that best lays view ``source`` onto ``target``."""
-        return scan_turn(
-            self.samples[source], self.trees[target], self.centre, self.normal, angles, self.cap
-        )[0]
+        return float(angles[int(np.argmax(self.scores(source, target, angles)))])
 
 
-def _initial_turns(scanner: _Scanner, n_views: int, config: FusionConfig) -> list[float]:
+def _initial_turns(
+    scanner: _Scanner, n_views: int, config: FusionConfig, nominal: list[float] | None = None
+) -> list[float]:
     """Turn (degrees) about the first-guess axis that best lays view k onto view k - 1.
 
-    A turntable turns one way: turns against the majority sense are searched again on the
-    majority's side only (a symmetric object can fool the first search).
+    Without ``nominal`` angles the whole circle (up to ``max_step_deg`` either way) is
+    searched; with them, ``angle_window_deg`` around the turn they predict, in either sense
+    (a user's angles may count the other way). A turntable turns one way: turns against the
+    majority sense are searched again on the majority's side only (a symmetric object can
+    fool the first search).
     """
     step = config.scan_step_deg
-    full = np.arange(-config.max_step_deg, config.max_step_deg + 0.5 * step, step)
-    turns = [scanner.best(k, k - 1, full) for k in range(1, n_views)]
+    reach = min(config.max_step_deg, 180.0)
+    # The whole circle once (-180 and 180 are the same turn), or up to +-reach.
+    full = np.arange(-reach, reach + (0.0 if reach >= 180.0 else 0.5 * step), step)
+    window = np.arange(-config.angle_window_deg, config.angle_window_deg + 0.5 * step, step)
+    candidates = []
+    for k in range(1, n_views):
+        if nominal is None:
+            candidates.append(full)
+        else:
+            gap = _wrap(nominal[k - 1] - nominal[k])
+            both = np.concatenate([gap + window, -gap + window])
+            candidates.append(np.array([_wrap(a) for a in both]))
+    turns = [scanner.best(k, k - 1, candidates[k - 1]) for k in range(1, n_views)]
     sense = np.sign(np.median(turns)) if turns else 0.0
     if sense == 0:
         return turns
-    half = full[np.sign(full) == sense]
     for k, t in enumerate(turns):
         if np.sign(t) != sense:
-            turns[k] = scanner.best(k + 1, k, half)
+            side = candidates[k][np.sign(candidates[k]) == sense]
+            if len(side):
+                turns[k] = scanner.best(k + 1, k, side)
     return turns
 
 
@@ -102,8 +139,11 @@ def pose_graph_registration(
     reg = o3d.pipelines.registration
     n_views = len(views)
     clouds = [v.cloud() for v in views]
-    scanner = _Scanner(views, plane, centre, config.icp_distance)
-    turns = _initial_turns(scanner, n_views, config)
+    scanner = _Scanner(views, plane, centre, config)
+    nominal = None
+    if all(v.turntable_deg is not None for v in views):
+        nominal = [float(v.turntable_deg) for v in views]
+    turns = _initial_turns(scanner, n_views, config, nominal)
     odometry: list[PairResult] = []
     for k in range(1, n_views):
         init = rotation_about_axis(centre, plane.normal, turns[k - 1])

@@ -14,6 +14,7 @@ import numpy as np
 
 from capture.fusion.config import FusionConfig
 from capture.fusion.turntable import Plane, rotation_about_axis, signed_turn_deg
+from capture.fusion.visibility import DepthView
 
 
 @dataclass(frozen=True)
@@ -37,6 +38,8 @@ class ViewCloud:
     reg_normals: np.ndarray
     initial: np.ndarray
     turntable_deg: float | None = None
+    sight: DepthView | None = None
+    """What the camera saw in this view (all of it, not only the object), for visibility tests."""
 
     def cloud(self):
         """The registration copy as an Open3D legacy point cloud with normals."""

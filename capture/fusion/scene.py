@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from capture.errors import FusionError
-from capture.fusion.turntable import Plane, fit_plane_lsq
+from capture.fusion.turntable import Plane, fit_plane_lsq, occupied_count
 
 log = logging.getLogger(__name__)
 
@@ -31,7 +31,7 @@ _RANSAC_CHUNK = 100
 """Candidate planes scored at once (a (N, 100) distance matrix)."""
 _RING_CELLS = 2
 """Width (footprint cells) of the ring around the object's foot searched for the plane."""
-_MIN_RING_SHARE = 0.3
+_MIN_RING_SHARE = 0.2
 """Share of that ring the plane must cover: the object stands on it, not in front of it."""
 
 _PARALLEL_DEG = 10.0
@@ -142,7 +142,8 @@ def _components(coords: np.ndarray, cell: float, min_count: int) -> tuple[np.nda
     shape = tuple(int(s) for s in ij.max(axis=0) + 1)
     flat = ij[:, 0] * shape[1] + ij[:, 1]
     counts = np.bincount(flat, minlength=shape[0] * shape[1]).reshape(shape)
-    labels, _ = ndimage.label(counts >= min_count, structure=np.ones((3, 3), dtype=int))
+    labels, _ = ndimage.label(counts >= occupied_count(counts, min_count),
+                              structure=np.ones((3, 3), dtype=int))  # fmt: skip
     return labels.reshape(-1)[flat], (lo, shape)
 
 
@@ -173,6 +174,7 @@ class _Candidate:
     members: np.ndarray
     centre_px: float
     seed_height: float
+    ring: float
 
 
 def _assess(
@@ -213,7 +215,20 @@ def _assess(
     if share < _MIN_RING_SHARE:
         return None
     return _Candidate(plane, inliers, members, float(pixel_offset[above[nearest]]),
-                      float(h[above[nearest]]))  # fmt: skip
+                      float(h[above[nearest]]), share)  # fmt: skip
+
+
+def _standing(family: list[_Candidate]) -> list[_Candidate]:
+    """The planes of a parallel family that the object could stand on.
+
+    A flat top of the object itself (or of a box beside it) is parallel to the disc too, and
+    "holds" only a bump of it with little plane around: such planes, holding under a quarter
+    of what the family's largest holds or showing around it under 60 % of the best ring, drop.
+    """
+    most = max(len(c.members) for c in family)
+    ring = max(c.ring for c in family)
+    kept = [c for c in family if len(c.members) >= 0.25 * most and c.ring >= 0.6 * ring]
+    return kept or family
 
 
 def _choose(found: list[_Candidate], slack_px: float) -> _Candidate:
@@ -236,7 +251,7 @@ def _choose(found: list[_Candidate], slack_px: float) -> _Candidate:
                 break
         else:
             families.append([c])
-    heads = [min(fam, key=lambda c: c.seed_height) for fam in families]
+    heads = [min(_standing(fam), key=lambda c: c.seed_height) for fam in families]
     upright = [c for c in heads if -float(c.plane.normal[1]) > np.cos(np.radians(_UPRIGHT_DEG))]
     return max(upright or heads, key=lambda c: len(c.members))
 

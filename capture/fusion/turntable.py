@@ -123,7 +123,8 @@ def footprint_component(
     shape = tuple(int(s) for s in ij.max(axis=0) + 1)
     flat = ij[:, 0] * shape[1] + ij[:, 1]
     counts = np.bincount(flat, minlength=shape[0] * shape[1]).reshape(shape)
-    labels, n = ndimage.label(counts >= min_count, structure=np.ones((3, 3), dtype=int))
+    labels, n = ndimage.label(counts >= occupied_count(counts, min_count),
+                              structure=np.ones((3, 3), dtype=int))  # fmt: skip
     if n == 0:
         return np.zeros(len(coords), dtype=bool)
     point_label = labels.reshape(-1)[flat]
@@ -137,6 +138,15 @@ def footprint_component(
         d = np.linalg.norm(centres - np.asarray(hint)[None, :], axis=1)
         best = int(labels[ii[np.argmin(d)], jj[np.argmin(d)]])
     return point_label == best
+
+
+def occupied_count(counts: np.ndarray, min_count: int) -> int:
+    """Points a footprint cell needs to count as occupied: ``min_count``, or fewer when the
+    view is so sparse (a small image) that a typical occupied cell holds less than twice it."""
+    occupied = counts[counts > 0]
+    if len(occupied) == 0:
+        return min_count
+    return int(min(min_count, max(1, int(np.median(occupied)) // 2)))
 
 
 def fit_circle(coords: np.ndarray) -> tuple[np.ndarray, float, float]:

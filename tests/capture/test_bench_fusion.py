@@ -10,7 +10,7 @@ from capture.synth.shapes import blob
 
 
 def test_each_case_prints_one_row_and_failures_do_not_stop_the_table(capsys):
-    picked = ["wall 1.6 m, no angles", "8 views, no angles", "librealsense .bag"]
+    picked = ["wall 1.6 m, no angles", "8 views, no angles", "librealsense .db3"]
     code = main(["--width", "96", "--height", "72", "--views", "8", "--points", "300",
                  *(x for name in picked for x in ("--case", name))])  # fmt: skip
     out = capsys.readouterr().out
