@@ -9,9 +9,10 @@ and 95th-percentile distance of the fused points to the ground-truth mesh (Open3
 The first rows are the blob on an empty rig (budget 10 s per 36 frames at 640x480 on a 2-core
 CPU); the rest are issue 37's harder recordings (budget 5 s): a wall, a big table, clutter and
 a hand in the room, 6/8/12 views with and without angles, irregular angles given as nominal
-ones, the Stanford bunny's real range scans (:mod:`capture.synth.stanford`, skipped without
-the data) and librealsense-written files (skipped without ``capture.synth.librealsense``). A
-case whose fusion fails prints its error in its row.
+ones, the Stanford bunny's real range scans (:mod:`capture.synth.stanford`: as pure turns, and
+each where its registration puts it, with and without the disc; skipped without the data) and
+librealsense-written files (skipped without ``capture.synth.librealsense``). A case whose
+fusion fails prints its error in its row.
 """
 
 from __future__ import annotations
@@ -58,6 +59,8 @@ WALL = (("wall_distance", 1.6),)
 TABLE = (("table_size", (1.2, 0.8)),)
 CLUTTER = (*TABLE, ("clutter", 6))
 ROOM = (*WALL, *TABLE, ("table_drop", 0.03), ("clutter", 6), ("hand", True))
+REGISTERED = (("placement", "registered"), ("disc", False))
+"""Each Stanford scan where bun.conf puts it (bun045, bun315 moved), no disc in view."""
 IRREGULAR = (0.0, 34.0, 90.0, 180.0, 270.0, 315.0)
 NOMINAL = (0.0, 45.0, 90.0, 180.0, 270.0, 315.0)
 
@@ -79,6 +82,8 @@ class Case:
     source: str = "render"
     """"render" (in memory), "stanford" (the real scans) or "librealsense-bag" / "-db3"
     (rendered, written by librealsense, read back by our sources)."""
+    stanford: tuple[tuple[str, object], ...] = ()
+    """:class:`~capture.synth.stanford.StanfordConfig` fields of a "stanford" case."""
 
     @property
     def budget(self) -> float:
@@ -118,6 +123,12 @@ CASES = (
     Case("stanford 6, no angles", False, False, SCAN_SENSOR, False, source="stanford"),
     Case("stanford 6, nominal angles", True, False, SCAN_SENSOR, False, source="stanford",
          given_angles=NOMINAL),
+    Case("stanford 6 registered, no disc, no angles", False, False, SCAN_SENSOR, False,
+         source="stanford", stanford=REGISTERED),
+    Case("stanford 6 registered, no disc, nominal angles", True, False, SCAN_SENSOR, False,
+         source="stanford", stanford=REGISTERED, given_angles=NOMINAL),
+    Case("stanford 6 registered, disc, no angles", False, False, SCAN_SENSOR, False,
+         source="stanford", stanford=(("placement", "registered"),)),
     Case("librealsense .bag, wall, no angles", False, False, RIG_SENSOR, False,
          scene=_rig(*WALL), source="librealsense-bag"),
     Case("librealsense .db3, wall, no angles", False, False, RIG_SENSOR, False,
@@ -197,13 +208,14 @@ def _render(case: Case, args: argparse.Namespace, mesh) -> tuple[Recording, Turn
 def _stanford(case: Case, args: argparse.Namespace, cache: dict) -> Recording:
     from capture.synth import stanford
 
-    key = ("stanford", case.sensor)
+    key = ("stanford", case.sensor, case.stanford)
     if key not in cache:
         if not stanford.has_stanford_data(args.data):
             where = args.data or stanford.default_data_dir()
             raise UnavailableError(f"no Stanford scans under {where}")
         config = stanford.StanfordConfig(width=args.width, height=args.height, color=False,
                                          sensor=case.sensor, seed=args.seed)  # fmt: skip
+        config = dataclasses.replace(config, **dict(case.stanford))
         rec = stanford.convert(args.data, config)
         truths = zip(rec.frames, rec.scene.angles, rec.camera_to_object)
         frames = [dataclasses.replace(f, turntable_deg=a, pose=p) for f, a, p in truths]

@@ -64,6 +64,8 @@ class TurntableScene:
     """Radius of the turntable disc (m); it is rendered, so fusion has to remove it."""
     disc_thickness: float = 0.02
     """Thickness of the disc (m); its top face is at z = 0."""
+    disc: bool = True
+    """Render the disc; False: the object alone in view (a range scan seen without support)."""
     object_size: float | None = 0.15
     """Scale the mesh so its largest extent is this (m); None keeps the mesh's own units (m)."""
     start_deg: float = 0.0
@@ -286,6 +288,8 @@ def render_views(
     rng: np.random.Generator | None = None,
     progress: Progress | None = None,
     open_surfaces: bool = False,
+    poses: np.ndarray | None = None,
+    disc_poses: np.ndarray | None = None,
 ) -> Iterator[DepthFrame]:
     """Like :func:`render_turntable`, for meshes already in the object frame.
 
@@ -295,10 +299,18 @@ def render_views(
         open_surfaces: the meshes are open sheets (range scans) wound towards their scanner:
             a ray that meets a sheet from behind reads invalid, as the surface that would have
             hidden that side is missing.
+        poses: (N, 4, 4) camera-to-object pose of each view when the object did not simply turn
+            with the disc (it was moved between views); None: :func:`true_poses`. The camera
+            and the room stay at ``camera_to_stand``; the frames' ``pose`` is this.
+        disc_poses: (N, 4, 4) where the disc lies in the object frame in each view (it turned
+            about its axis while the object moved on it); None: the disc frame is the object's.
     """
     check_scene(scene)
     if len(objects) not in (1, scene.views):
         raise CaptureError(f"need 1 or {scene.views} object meshes, got {len(objects)}")
+    for name, given in (("poses", poses), ("disc_poses", disc_poses)):
+        if given is not None and np.shape(given) != (scene.views, 4, 4):
+            raise CaptureError(f"{name} must be ({scene.views}, 4, 4), got {np.shape(given)}")
     meshes = []
     for v, f in objects:
         meshes.append((np.asarray(v, dtype=np.float64), np.asarray(f, dtype=np.int64)))
@@ -306,24 +318,33 @@ def render_views(
     rng = rng if rng is not None else np.random.default_rng(scene.seed)
     reach = max(float(np.hypot(v[:, 0], v[:, 1]).max()) for v, _ in meshes)
     parts = room_parts(scene, reach)
-    return _frames(scene, rng, progress, meshes, parts, open_surfaces)
+    return _frames(scene, rng, progress, meshes, parts, open_surfaces, poses, disc_poses)
 
 
-def _frames(scene, rng, progress, meshes, parts: list[RoomPart], open_surfaces: bool):
+def _frames(scene, rng, progress, meshes, parts: list[RoomPart], open_surfaces: bool,
+            poses: np.ndarray | None, disc_poses: np.ndarray | None):  # fmt: skip
     intr = scene_intrinsics(scene)
     rays_cam = _pixel_rays(intr)
     cam_stand = camera_to_stand(scene)
     unit = scene.sensor.depth_unit
     disc = cylinder(scene.disc_radius, -scene.disc_thickness, 0.0)
+    moved = poses is not None
+    poses = true_poses(scene) if poses is None else np.asarray(poses, dtype=np.float64)
     room, room_rgb = None, np.array([p.rgb for p in parts]).reshape(-1, 3)
     if parts:
         # The room does not move: one cast from the tripod serves every view.
         fixed, _ = _raycasting_scene([(p.vertices, p.faces) for p in parts])
         room = _cast(fixed, cam_stand[:3, 3], rays_cam @ cam_stand[:3, :3].T)
-    rotating = None
-    for index, (deg, pose) in enumerate(zip(turntable_angles(scene), true_poses(scene))):
-        if rotating is None or len(meshes) > 1:
-            rotating, (obj_id, disc_id) = _raycasting_scene([meshes[index % len(meshes)], disc])
+    rotating, disc_from_object = None, None
+    for index, (deg, pose) in enumerate(zip(turntable_angles(scene), poses)):
+        if rotating is None or len(meshes) > 1 or disc_poses is not None:
+            view_disc = [disc] if scene.disc else []
+            if disc_poses is not None and scene.disc:
+                place = np.asarray(disc_poses[index], dtype=np.float64)
+                view_disc = [(disc[0] @ place[:3, :3].T + place[:3, 3], disc[1])]
+                disc_from_object = np.linalg.inv(place)
+            rotating, ids = _raycasting_scene([meshes[index % len(meshes)], *view_disc])
+            obj_id, disc_id = ids[0], (ids[1] if scene.disc else len(ids))  # no disc: no id
         dirs = rays_cam @ pose[:3, :3].T
         hit = _cast(rotating, pose[:3, 3], dirs)
         t, normal = hit["t_hit"], hit["primitive_normals"]
@@ -336,13 +357,15 @@ def _frames(scene, rng, progress, meshes, parts: list[RoomPart], open_surfaces: 
             t = np.where(nearer, room["t_hit"], t)
             gid = np.where(nearer, _ROOM - room["geometry_ids"].astype(np.int64), gid)
             # Room normals are in the stand frame: bring them to the object frame like the rays.
-            n_obj = room["primitive_normals"] @ rot_z(-deg)[:3, :3].T
+            to_obj = pose @ np.linalg.inv(cam_stand) if moved else rot_z(-deg)
+            n_obj = room["primitive_normals"] @ to_obj[:3, :3].T
             normal = np.where(nearer[..., None], n_obj, normal)
         cos_inc = np.abs(np.einsum("hwc,hwc->hw", normal, dirs)) / np.linalg.norm(dirs, axis=-1)
         raw = apply_sensor(t, cos_inc, scene.sensor, rng)
         color = None
         if scene.color:
-            color = _shade(pose, dirs, t, gid, cos_inc, obj_id, disc_id, room_rgb)
+            color = _shade(pose, dirs, t, gid, cos_inc, (obj_id, disc_id), room_rgb,
+                           disc_from_object)  # fmt: skip
         yield DepthFrame(
             depth=raw.astype(np.float32) * np.float32(unit),
             intrinsics=intr,
@@ -357,13 +380,20 @@ def _frames(scene, rng, progress, meshes, parts: list[RoomPart], open_surfaces: 
             progress("render", index + 1, scene.views)
 
 
-def _shade(pose, dirs, t, gid, cos_inc, obj_id, disc_id, room_rgb) -> np.ndarray:
-    """(H, W, 3) uint8 colour: headlight Lambert shading, a sector pattern on the disc."""
+def _shade(pose, dirs, t, gid, cos_inc, ids, room_rgb, disc_from_object=None) -> np.ndarray:
+    """(H, W, 3) uint8 colour: headlight Lambert shading, a sector pattern on the disc.
+
+    ids: the (object, disc) geometry ids; disc_from_object: (4, 4) when the disc frame is not
+    the object's (the pattern turns with the disc).
+    """
+    obj_id, disc_id = ids
     shade = (0.25 + 0.75 * cos_inc)[..., None]
     out = np.full((*t.shape, 3), _BACKGROUND / 255.0)
     is_obj, is_disc, is_room = gid == obj_id, gid == disc_id, (gid <= _ROOM) & np.isfinite(t)
     out[is_obj] = (_OBJECT_RGB * shade)[is_obj]
     pts = pose[:3, 3] + dirs * np.where(np.isfinite(t), t, 0.0)[..., None]
+    if disc_from_object is not None:
+        pts = pts @ disc_from_object[:3, :3].T + disc_from_object[:3, 3]
     sector = (np.floor(np.arctan2(pts[..., 1], pts[..., 0]) / (np.pi / 6)) % 2).astype(bool)
     disc_rgb = np.where(sector[..., None], _DISC_RGB[1], _DISC_RGB[0])
     out[is_disc] = (disc_rgb * shade)[is_disc]

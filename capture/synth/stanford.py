@@ -15,13 +15,22 @@ scan. This module turns them into what a depth camera on a tripod would have rec
    not a turn about that line (the bunny was moved on the disc for ``bun045`` and ``bun315``)
    are left out of the axis position.
 4. The object frame is the turntable frame of :mod:`capture.synth.render` (z up the axis, origin
-   on it at the bunny's lowest point). View ``k`` shows the registered scan turned by the fitted
-   angle ``a_k`` about the axis, so the object moves exactly as on a turntable and the true
-   camera-to-object pose is ``Rz(-a_k) @ camera_to_stand``; only the registration's residual
-   off-turntable motion (which we cannot render without moving the disc) is dropped.
-5. A disc (top at z = 0, under the bunny) turns with the object; a fixed pinhole camera
-   ray-casts scan ``k`` and the disc. Rays that meet a scan sheet from behind read invalid: the
-   surface that would have hidden it was never scanned.
+   on it at the bunny's lowest point); every scan is registered into it. Where the camera sees
+   it from (``StanfordConfig.placement``):
+
+   * ``"turntable"``: view ``k`` shows the scan turned by the fitted angle ``a_k`` about the
+     axis, so the object moves exactly as on a turntable and the true camera-to-object pose is
+     ``Rz(-a_k) @ camera_to_stand``; the registration's leftover motion off the turntable is
+     dropped.
+   * ``"registered"``: the camera is fixed in the scanner's frame (the raw scan coordinates are
+     what the fixed scanner saw), placed as the turntable placement's first view. The pose of
+     view ``k`` is ``object_from_world @ world_from_scan_k @ camera_to_scanner``, straight from
+     ``bun.conf``: the bunny really moved for ``bun045`` and ``bun315``.
+
+5. A disc (top at z = 0, under the bunny as in the first view; ``StanfordConfig.disc``) turns
+   by ``a_k`` about the fitted axis; with the registered placement it cannot follow a moved
+   bunny. A fixed pinhole camera ray-casts scan ``k`` and the disc. Rays that meet a scan sheet
+   from behind read invalid: the surface that would have hidden it was never scanned.
 
 The frames carry neither angles nor poses, as from a camera that knows nothing of the turntable.
 The Stanford turntable turned clockwise seen from above: in this project's counter-clockwise
@@ -43,7 +52,7 @@ import numpy as np
 from capture.errors import CaptureError
 from capture.frames import DepthFrame
 from capture.synth.recording import SynthRecording
-from capture.synth.render import TurntableScene, render_views, true_poses
+from capture.synth.render import TurntableScene, camera_to_stand, render_views, rot_z, true_poses
 from capture.synth.sensor import SensorModel
 
 DATA_ENV = "IMG_BENCH_DATA"
@@ -53,6 +62,7 @@ NOMINAL_DEG = (0.0, 45.0, 90.0, 180.0, 270.0, 315.0)
 """The turntable angles the scans are named for (clockwise seen from above)."""
 SCAN_DIR = "stanford-bunny/scans"
 TRUTH = "meshes/bunny.off"
+PLACEMENTS = ("turntable", "registered")
 UP_HINT = np.array([0.0, 1.0, 0.0])
 """The Cyberware frame has +y up: it picks the sign of the fitted axis."""
 
@@ -242,6 +252,11 @@ class StanfordConfig:
     """From the camera to the point it looks at, half-way up the bunny (m)."""
     elevation_deg: float = 15.0
     """The camera looks down this much; the scanner looked level, so keep it small."""
+    placement: str = "turntable"
+    """``"turntable"``: pure turns by the fitted angles; ``"registered"``: each scan where
+    ``bun.conf`` puts it, seen from a camera fixed in the scanner's frame (module docstring)."""
+    disc: bool = True
+    """Render the turntable disc under the bunny; False: the scans alone in view."""
     disc_radius: float = 0.12
     disc_thickness: float = 0.02
     max_edge: float = 0.003
@@ -274,6 +289,9 @@ class StanfordRecording:
     fit: TurntableFit
     world_to_object: np.ndarray
     """(4, 4) from the scans' world (``bunny.off``) frame to the object frame."""
+    placement: str = "turntable"
+    camera_to_scanner: np.ndarray | None = None
+    """(4, 4) the fixed camera in the scanner's frame (the registered placement), else None."""
 
 
 def read_off(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -294,6 +312,9 @@ def convert(data_dir: str | Path | None = None, config: StanfordConfig | None = 
             names: tuple[str, ...] = SCANS) -> StanfordRecording:  # fmt: skip
     """Read the scans under ``data_dir`` (default :func:`default_data_dir`) and render them."""
     config = config or StanfordConfig()
+    if config.placement not in PLACEMENTS:
+        raise CaptureError(f"placement must be one of {', '.join(PLACEMENTS)}, got "
+                           f"{config.placement!r}")  # fmt: skip
     root = Path(data_dir) if data_dir is not None else default_data_dir()
     if not has_stanford_data(root):
         raise CaptureError(f"no Stanford bunny scans under {root} ({SCAN_DIR}, {TRUTH})")
@@ -321,6 +342,7 @@ def convert(data_dir: str | Path | None = None, config: StanfordConfig | None = 
         look_at_height=float(truth[:, 2].max()) / 2.0,
         disc_radius=config.disc_radius,
         disc_thickness=config.disc_thickness,
+        disc=config.disc,
         object_size=None,
         seconds_per_view=config.seconds_per_view,
         color=config.color,
@@ -328,11 +350,34 @@ def convert(data_dir: str | Path | None = None, config: StanfordConfig | None = 
         seed=config.seed,
     )
     scene = replace(scene, **dict(config.room))
-    rendered = render_views(scene, objects, open_surfaces=True)
+    poses, disc_poses, cam_scanner = true_poses(scene), None, None
+    if config.placement == "registered":
+        poses, disc_poses, cam_scanner = registered_poses(scene, world_from_scan, to_object)
+    rendered = render_views(scene, objects, open_surfaces=True, poses=poses,
+                            disc_poses=disc_poses if scene.disc else None)  # fmt: skip
     frames = tuple(replace(f, turntable_deg=None, pose=None) for f in rendered)
     nominal = tuple(NOMINAL_DEG[SCANS.index(n)] if n in SCANS else math.nan for n in names)
-    return StanfordRecording(frames, tuple(names), scene, true_poses(scene), nominal, truth,
-                             truth_f, fit, to_object)  # fmt: skip
+    return StanfordRecording(frames, tuple(names), scene, poses, nominal, truth, truth_f, fit,
+                             to_object, config.placement, cam_scanner)  # fmt: skip
+
+
+def registered_poses(
+    scene: TurntableScene, world_from_scan: np.ndarray, world_to_object: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The camera fixed in the scanner's frame, each scan where its registration puts it.
+
+    The camera sits where ``scene`` puts it for the first view (``true_poses(scene)[0]``).
+    Returns the (N, 4, 4) camera-to-object poses, the (N, 4, 4) disc placements in the object
+    frame (the disc turned by ``scene.angles`` about its axis, fixed to the stand) and the
+    (4, 4) camera-to-scanner transform.
+    """
+    first = true_poses(scene)[0]
+    cam_scanner = np.linalg.inv(world_to_object @ world_from_scan[0]) @ first
+    poses = np.einsum("ij,njk,kl->nil", world_to_object, world_from_scan, cam_scanner)
+    stand_from_camera = np.linalg.inv(camera_to_stand(scene))
+    turns = np.stack([rot_z(float(a)) for a in scene.angles])
+    disc = np.einsum("nij,jk,nkl->nil", poses, stand_from_camera, turns)
+    return poses, disc, cam_scanner
 
 
 def _object_frame(fit: TurntableFit, truth: np.ndarray, scanner: np.ndarray) -> np.ndarray:
@@ -358,7 +403,7 @@ def write_stanford(out: str | Path, recording: StanfordRecording, options=None) 
 
     path = write_recording(out, recording.frames, options, total=len(recording.frames))
     ply, poses = write_truth(path, recording.truth_vertices, recording.truth_faces,
-                             recording.scene)  # fmt: skip
+                             recording.scene, recording.camera_to_object)  # fmt: skip
     return SynthRecording(path, ply, poses)
 
 
@@ -372,6 +417,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--size", default="640x480", help="image size WxH")
     p.add_argument("--distance", type=float, default=0.45, help="camera distance (m)")
     p.add_argument("--elevation", type=float, default=15.0, help="camera elevation (degrees)")
+    p.add_argument("--placement", choices=PLACEMENTS, default="turntable",
+                   help="turntable: pure turns by the fitted angles; registered: each scan where "
+                   "bun.conf puts it, from a camera fixed in the scanner's frame")  # fmt: skip
+    p.add_argument("--no-disc", action="store_true", help="no turntable disc in view")
     p.add_argument("--no-color", action="store_true", help="depth only")
     args = p.parse_args(argv)
     try:
@@ -380,7 +429,8 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write(f"error: --size must look like 640x480, got {args.size!r}\n")
         return 1
     config = StanfordConfig(width=width, height=height, camera_distance=args.distance,
-                            elevation_deg=args.elevation, color=not args.no_color)  # fmt: skip
+                            elevation_deg=args.elevation, color=not args.no_color,
+                            placement=args.placement, disc=not args.no_disc)  # fmt: skip
     try:
         made = write_stanford(args.output, convert(args.data, config))
     except CaptureError as err:

@@ -61,8 +61,14 @@ def truth_paths(recording: str | Path) -> tuple[Path, Path]:
     return rec.with_name(f"{stem}.truth.ply"), rec.with_name(f"{stem}.poses.json")
 
 
-def poses_document(scene: TurntableScene) -> dict[str, object]:
-    """The JSON-ready pose description of ``scene`` (see the module docstring)."""
+def poses_document(scene: TurntableScene, camera_to_object: np.ndarray | None = None
+                   ) -> dict[str, object]:  # fmt: skip
+    """The JSON-ready pose description of ``scene`` (see the module docstring).
+
+    camera_to_object: (N, 4, 4) the frames' true poses when the object did not simply turn with
+    the disc (it was moved on it between views); None: :func:`true_poses` of ``scene``.
+    """
+    poses = true_poses(scene) if camera_to_object is None else np.asarray(camera_to_object)
     cam = camera_to_stand(scene)
     stand_to_cam = np.linalg.inv(cam)
     k = scene_intrinsics(scene)
@@ -87,23 +93,28 @@ def poses_document(scene: TurntableScene) -> dict[str, object]:
                 "turntable_deg": float(a),
                 "camera_to_object": pose.tolist(),
             }
-            for i, (a, pose) in enumerate(zip(turntable_angles(scene), true_poses(scene)))
+            for i, (a, pose) in enumerate(zip(turntable_angles(scene), poses))
         ],
     }
 
 
 def write_truth(
-    recording: str | Path, vertices: np.ndarray, faces: np.ndarray, scene: TurntableScene
+    recording: str | Path,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    scene: TurntableScene,
+    camera_to_object: np.ndarray | None = None,
 ) -> tuple[Path, Path]:
     """Write the truth mesh (object frame, as placed by the renderer) and the poses JSON.
 
-    vertices: (V, 3) already in the object frame (:func:`~capture.synth.render.place_on_disc`).
+    vertices: (V, 3) already in the object frame (:func:`~capture.synth.render.place_on_disc`);
+    camera_to_object: as for :func:`poses_document`.
     """
     import trimesh
 
     ply, poses = truth_paths(recording)
     trimesh.Trimesh(np.asarray(vertices), np.asarray(faces), process=False).export(ply)
-    poses.write_text(json.dumps(poses_document(scene), indent=1))
+    poses.write_text(json.dumps(poses_document(scene, camera_to_object), indent=1))
     return ply, poses
 
 

@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 
 from capture.errors import CaptureError
 from capture.sources import open_source
-from capture.synth.render import true_poses
+from capture.synth.render import camera_to_stand, rot_z, true_poses
 from capture.synth.sensor import SensorModel
 from capture.synth.stanford import (
     NOMINAL_DEG,
@@ -189,6 +189,80 @@ def test_frames_back_project_onto_the_truth(stanford):
         disc = pts[~on_object]
         assert np.mean(np.abs(disc[:, 2]) < 1e-3) > 0.5
         assert np.all(np.hypot(disc[:, 0], disc[:, 1]) < rec.scene.disc_radius + 1e-3)
+
+
+def _back_project(frame, pose) -> np.ndarray:
+    """(N, 3) the frame's valid pixels through ``pose`` (4, 4) camera-to-somewhere."""
+    k = frame.intrinsics
+    v, u = np.nonzero(frame.valid_mask)
+    z = frame.depth[v, u].astype(np.float64)
+    pts = np.stack([(u - k.cx) * z / k.fx, (v - k.cy) * z / k.fy, z], axis=1)
+    return pts @ pose[:3, :3].T + pose[:3, 3]
+
+
+@pytest.fixture(scope="module")
+def registered():
+    if not has_stanford_data(DATA):
+        pytest.skip(f"no Stanford scans in {DATA}")
+    config = StanfordConfig(width=160, height=120, placement="registered", disc=False)
+    return convert(DATA, config)
+
+
+def test_registered_views_are_what_one_fixed_scanner_saw(registered, stanford):
+    rec = registered
+    assert rec.placement == "registered" and not rec.scene.disc
+    conf = read_conf(DATA / SCAN_DIR / "bun.conf")
+    # The camera sits as the turntable placement's first view; the poses come from bun.conf.
+    np.testing.assert_allclose(rec.camera_to_object[0], stanford.camera_to_object[0], atol=1e-12)
+    for name, frame, pose in zip(SCANS, rec.frames, rec.camera_to_object):
+        assert frame.turntable_deg is None and frame.pose is None
+        on_truth = _distance(rec.truth_vertices, rec.truth_faces, _back_project(frame, pose))
+        assert len(on_truth) > 500 and on_truth.mean() < 1e-3, name  # no disc: all bunny
+        assert np.percentile(on_truth, 95) < 2e-3, name
+        # Through the one fixed camera, each frame lands on its own raw scan, unmoved.
+        scan = read_range_ply(DATA / SCAN_DIR / f"{name}.ply")
+        raw = _distance(scan.vertices, scan.faces, _back_project(frame, rec.camera_to_scanner))
+        assert np.median(raw) < 0.5e-3, name
+        np.testing.assert_allclose(rec.world_to_object @ conf[name] @ rec.camera_to_scanner, pose,
+                                   atol=1e-12)  # fmt: skip
+    # bun045 and bun315 really moved: the pure turn by the fitted angle misses them.
+    turned = stanford.camera_to_object
+    shift = np.linalg.norm(rec.camera_to_object[:, :3, 3] - turned[:, :3, 3], axis=1)
+    assert np.all(shift[[0, 2, 3, 4]] < 2e-3) and np.all(shift[[1, 5]] > 1e-2)
+
+
+@needs_data
+def test_registered_disc_turns_under_the_moved_bunny():
+    config = StanfordConfig(width=160, height=120, placement="registered", color=False)
+    rec = convert(DATA, config)
+    cam = camera_to_stand(rec.scene)
+    for name, frame, pose, a in zip(SCANS, rec.frames, rec.camera_to_object, rec.scene.angles):
+        # In the disc's own frame (turned by the fitted angle, fixed to the stand) the disc top
+        # is at z = 0 within its radius; the rest is the bunny, on the truth in the object frame.
+        disc_frame = _back_project(frame, rot_z(-a) @ cam)
+        on_disc = disc_frame[:, 2] < 1e-3
+        assert np.mean(np.abs(disc_frame[on_disc, 2]) < 1e-3) > 0.5, name
+        assert np.all(np.hypot(*disc_frame[on_disc, :2].T) < rec.scene.disc_radius + 1e-3)
+        bunny = _back_project(frame, pose)[~on_disc]
+        d = _distance(rec.truth_vertices, rec.truth_faces, bunny)
+        assert len(d) > 500 and d.mean() < 1e-3 and np.percentile(d, 95) < 2e-3, name
+
+
+def test_registered_recording_from_the_command_line(registered, tmp_path, capsys):
+    out = tmp_path / "bunny.bag"
+    args = ["-o", str(out), "--size", "64x48", "--placement", "registered", "--no-disc"]
+    assert main([*args, "--no-color"]) == 0
+    assert "6 views" in capsys.readouterr().out
+    truth = load_truth(out)
+    np.testing.assert_allclose(truth.camera_to_object, registered.camera_to_object, atol=1e-12)
+    with open_source(out) as src:
+        frames = list(src.frames())
+    assert len(frames) == 6
+    for frame, pose in zip(frames, truth.camera_to_object):
+        d = _distance(truth.vertices, truth.faces, _back_project(frame, pose))
+        assert d.mean() < 1.5e-3
+    with pytest.raises(CaptureError, match="placement must be one of"):
+        convert(DATA, StanfordConfig(placement="moved"))
 
 
 def test_recording_round_trips_with_its_truth(stanford, tmp_path):
