@@ -143,6 +143,22 @@ def _check_frame(frame: object, position: int) -> DepthFrame:
     return frame
 
 
+def _robust_sigma(heights: np.ndarray, rounds: int = 4) -> float:
+    """1 sigma (m) of heights (N,) about a plane, by 1.4826 MAD within 3 sigma, iterated.
+
+    The band first holds the disc's rim and side and whatever stands a few millimetres off
+    it; narrowing it to three of its own sigmas leaves the disc's noise.
+    """
+    h = np.asarray(heights, dtype=np.float64)
+    sigma = 0.0
+    for _ in range(rounds):
+        if len(h) == 0:
+            break
+        sigma = 1.4826 * float(np.median(np.abs(h)))
+        h = h[np.abs(h) < 3.0 * sigma + 1e-6]
+    return sigma
+
+
 def _roi_mask(shape: tuple[int, ...], roi: tuple[int, int, int, int]) -> np.ndarray:
     """(H, W) bool: the pixels inside the region of interest (x0, y0, x1, y1)."""
     h, w = shape
@@ -355,7 +371,7 @@ class _Views:
         reach = np.linalg.norm(self.plane.to_2d(sample) - self.first_hint, axis=1)
         radius = float(np.max(np.linalg.norm(support.footprint - self.first_hint, axis=1)))
         near = h[(np.abs(h) < 3.0 * cfg.plane_distance) & (reach < max(2.0 * radius, 0.05))]
-        self.pixel_noise = float(1.4826 * np.median(np.abs(near))) if len(near) else 0.0
+        self.pixel_noise = _robust_sigma(near)
         if cfg.adapt_to_noise:
             self.config = adapted(cfg, self.pixel_noise)
 
@@ -491,10 +507,12 @@ def fuse(
 
     t0 = time.perf_counter()
     moved = [out @ t for t in registration.transforms]
+    sights = [v.sight.moved(m) if v.sight is not None else None for v, m in zip(views, moved)]
     points, normals, counts = merge_views(
         [_transform(v.points, m) for v, m in zip(views, moved)],
         [v.sights @ m[:3, :3].T.astype(np.float32) for v, m in zip(views, moved)],
         config,
+        sights if all(s is not None for s in sights) else None,
     )
     seconds["merge"] = time.perf_counter() - t0
     if len(points) < MIN_POINTS:

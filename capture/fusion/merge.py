@@ -7,6 +7,7 @@ import logging
 import numpy as np
 
 from capture.fusion.config import FusionConfig
+from capture.fusion.visibility import DepthView, agreement
 
 log = logging.getLogger(__name__)
 
@@ -38,6 +39,9 @@ def view_support(points: np.ndarray, labels: np.ndarray, radius: float) -> np.nd
     b = _views_per_cell(points, labels, radius, 0.5)
     return np.maximum(a, b) - 1
 
+
+_VOTERS = 12
+"""Views, evenly spread over the scan, that vote on every merged point's free space."""
 
 _SPAN = 6.0
 """Neighbourhood radius wanted, in RMS residuals of the local plane fits."""
@@ -92,10 +96,48 @@ def project_to_surface(
     return queries - offset[:, None] * fitted, fitted
 
 
+def adaptive_support(support: np.ndarray, wanted: int, min_share: float = 0.5) -> int:
+    """The support to demand of merged points: ``wanted``, or less where views overlap little.
+
+    support: (N,) other views near each point. A sparse scan (six views a quarter turn apart)
+    sees much of its surface from one view only; demanding ``wanted`` there would empty the
+    cloud. The demand drops until at least ``min_share`` of the points stay (down to 0).
+    """
+    need = int(wanted)
+    while need > 0 and np.mean(support >= need) < min_share:
+        need -= 1
+    return need
+
+
+def free_space_votes(
+    points: np.ndarray, labels: np.ndarray, views: list[DepthView], surface: float, free: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) counts of the *other* views that confirm / contradict each merged point.
+
+    points: (N, 3) in the frame the ``views`` (placed by their registration) look into;
+    labels: (N,) the view each point came from. At most 12 views, spread over the scan, vote
+    (enough evidence, and bounded time on long scans). A point in front of what another camera
+    measured there is in its free space: a stray pixel, clutter that did not turn with the
+    object, or a mis-registered view.
+    """
+    confirmed = np.zeros(len(points), dtype=np.int64)
+    contradicted = np.zeros(len(points), dtype=np.int64)
+    pts32 = np.asarray(points, dtype=np.float32)
+    voters = np.unique(np.linspace(0, len(views) - 1, min(len(views), _VOTERS)).round())
+    for k in voters.astype(np.int64):
+        view = views[k]
+        others = labels != k
+        yes, no = agreement(view, pts32[others], surface, free)
+        confirmed[others] += yes
+        contradicted[others] += no
+    return confirmed, contradicted
+
+
 def merge_views(
     points: list[np.ndarray],
     sights: list[np.ndarray],
     config: FusionConfig,
+    views: list[DepthView] | None = None,
 ) -> tuple[np.ndarray, np.ndarray | None, dict[str, int]]:
     """One cloud from registered views.
 
@@ -104,6 +146,8 @@ def merge_views(
         sights: per view (N_k, 3) float unit directions from each point to its camera; they
             only orient the normals fitted to the merged surface.
         config: support, voxel, outlier and sampling settings.
+        views: what each camera saw, placed in the output frame; points that more other
+            views contradict (see :func:`free_space_votes`) than confirm are dropped.
 
     Returns:
         points (M, 3) float64 with M <= ``config.points_target``, normals (M, 3) float64 or
@@ -115,9 +159,18 @@ def merge_views(
     pts = np.concatenate(points)
     nrm = np.concatenate(sights).astype(np.float64)
     counts = {"merged": len(pts)}
+    if views is not None and len(views) > 1:
+        surface = max(2.0 * config.view_voxel, config.icp_distance / 2.0)
+        yes, no = free_space_votes(pts, labels, views, surface, config.icp_distance)
+        keep = (no == 0) | (yes >= no)
+        pts, nrm, labels = pts[keep], nrm[keep], labels[keep]
+    counts["carved"] = len(pts)
     if config.min_support_views > 0 and len(points) > config.min_support_views:
-        keep = view_support(pts, labels, 2.0 * config.view_voxel) >= config.min_support_views
+        support = view_support(pts, labels, 2.0 * config.view_voxel)
+        need = adaptive_support(support, config.min_support_views)
+        keep = support >= need
         pts, nrm = pts[keep], nrm[keep]
+        counts["support_views"] = need
     counts["supported"] = len(pts)
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     pcd.normals = o3d.utility.Vector3dVector(nrm)

@@ -65,16 +65,17 @@ def reduced_view(depth: np.ndarray, valid: np.ndarray, intrinsics, common_from_c
 
 def _observed(view: DepthView, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Depth of points (..., 3) in the view's camera, and the depth it measured there (0: none)."""
-    t = view.camera_from_common
-    cam = points @ t[:3, :3].T + t[:3, 3]
+    t = view.camera_from_common.astype(np.float32)
+    cam = np.asarray(points, dtype=np.float32) @ t[:3, :3].T + t[:3, 3]
     z = cam[..., 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = np.rint(view.fx * cam[..., 0] / z + view.cx)
-        v = np.rint(view.fy * cam[..., 1] / z + view.cy)
     h, w = view.depth.shape
-    inside = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    seen = np.zeros(z.shape, dtype=np.float32)
-    seen[inside] = view.depth[v[inside].astype(np.int64), u[inside].astype(np.int64)]
+    ahead = z > 1e-6
+    safe = np.where(ahead, z, np.float32(1.0))
+    u = np.floor(np.float32(view.fx) * cam[..., 0] / safe + np.float32(view.cx + 0.5))
+    v = np.floor(np.float32(view.fy) * cam[..., 1] / safe + np.float32(view.cy + 0.5))
+    inside = ahead & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    flat = np.where(inside, v * w + u, 0).astype(np.int64)
+    seen = np.where(inside, view.depth.reshape(-1)[flat], np.float32(0.0))
     return z, seen
 
 
