@@ -13,7 +13,9 @@ import numpy as np
 from capture.errors import FusionError
 from capture.frames import DepthFrame
 from capture.fusion.backproject import _check_depth, backproject, pixel_rays, valid_depth_mask
+from capture.fusion.confidence import assess
 from capture.fusion.config import FusionConfig
+from capture.fusion.free import free_registration, release_views
 from capture.fusion.merge import merge_views
 from capture.fusion.posegraph import pose_graph_registration
 from capture.fusion.refine import refine_rigid
@@ -24,7 +26,7 @@ from capture.fusion.register import (
     sample_rows,
     turntable_registration,
 )
-from capture.fusion.scene import find_support
+from capture.fusion.scene import Support, find_support
 from capture.fusion.turntable import (
     Plane,
     axis_from_motions,
@@ -44,6 +46,8 @@ Progress = Callable[[str, int, int], None]
 
 _MIN_NOISE = 0.0005
 """Floor (m) of the depth noise assumed when picking disc pixels (quantised ideal cameras)."""
+_VIRTUAL_MARGIN = 0.05
+"""With no support seen, the stand-in plane lies this far (m) below the object's lowest point."""
 _DISC_SAMPLES = 4000
 """Disc pixels kept per view for levelling the plane."""
 
@@ -197,6 +201,7 @@ class _Views:
         self.first_hint: np.ndarray | None = None
         self.planes_seen = 0
         self.disc_points: list[np.ndarray] = []
+        self.virtual = False
         self.disc_reach = 0.0
 
     def _rays(self, frame: DepthFrame) -> np.ndarray:
@@ -359,6 +364,8 @@ class _Views:
         cfg = self.config
         pts = _transform(raw, initial)
         support = find_support(pts, pixels, centre_px, initial[:3, 3], cfg)
+        if support is None:
+            support = self._no_support(pts, pixels, centre_px, initial)
         self.plane = support.plane
         self.planes_seen = support.candidates
         self.first_hint = np.median(support.footprint, axis=0)
@@ -374,6 +381,23 @@ class _Views:
         self.pixel_noise = _robust_sigma(near)
         if cfg.adapt_to_noise:
             self.config = adapted(cfg, self.pixel_noise)
+
+    def _no_support(
+        self, pts: np.ndarray, pixels: np.ndarray, centre_px: np.ndarray, initial: np.ndarray
+    ) -> Support:
+        """A stand-in support when the view shows the object alone (no disc, no table).
+
+        Up is guessed as the first camera's -y (an upright camera); the plane goes a margin
+        below the object's lowest point, so that all of it stands above, whatever way the true
+        axis leans. Registration then finds the axis from the motions and replaces the plane.
+        """
+        self.virtual = True
+        up = initial[:3, :3] @ np.array([0.0, -1.0, 0.0])
+        low = float(np.min(pts @ up))
+        plane = Plane(normal=up, offset=-(low - _VIRTUAL_MARGIN), noise=0.0)
+        near = np.argmin(np.linalg.norm(pixels - centre_px, axis=1))
+        log.info("no support plane in the first view: taking it as the object alone")
+        return Support(plane, np.zeros((0, 3)), plane.to_2d(pts[[near]]), 0)
 
     def _first_centre(self, footprint: np.ndarray) -> np.ndarray:
         """First guess of the axis: the disc's centre, else the middle of the object's footprint.
@@ -402,6 +426,8 @@ def _register(acc: _Views, centre: np.ndarray, config: FusionConfig, progress) -
         return Registration([np.eye(4)], None, 0, {})
     if acc.mode == "turntable":
         return turntable_registration(views, plane, centre, config)
+    if acc.virtual:
+        return free_registration(views, plane, config, progress)
     if acc.mode == "poses":
         transforms = [np.eye(4) for _ in views]
         figures: dict[str, object] = {}
@@ -411,6 +437,17 @@ def _register(acc: _Views, centre: np.ndarray, config: FusionConfig, progress) -
         axis = axis_from_motions([t @ v.initial for t, v in zip(transforms, views)], plane)
         return Registration(transforms, axis, 0, figures)
     return pose_graph_registration(views, plane, centre, config, progress=progress)
+
+
+def _release(views: list[ViewCloud], registration: Registration, config) -> Registration:
+    """Free views that a turn cannot lay onto the rest (the object was moved on the disc)."""
+    if len(views) < 3:
+        return registration
+    transforms, moved = release_views(views, registration.transforms, config)
+    if not moved:
+        return registration
+    figures = {**registration.figures, "released_views": [views[k].index for k in moved]}
+    return replace(registration, transforms=transforms, figures=figures)
 
 
 def _quality(views: list[ViewCloud], transforms: list[np.ndarray], distance: float) -> list:
@@ -498,6 +535,13 @@ def fuse(
 
     t0 = time.perf_counter()
     registration = _register(acc, centre, config, progress)
+    if acc.mode != "poses" and not acc.virtual:
+        registration = _release(views, registration, config)
+    if registration.plane is not None:
+        plane = registration.plane
+    confidence = assess(views, registration.transforms, config.icp_distance)
+    if confidence.warning is not None:
+        log.info("%s", confidence.warning)
     seconds["register"] = time.perf_counter() - t0
     axis_point = registration.axis_point if registration.axis_point is not None else centre
     turn = 0.0
@@ -549,6 +593,8 @@ def fuse(
         "rotation_error_max_deg": float(np.max(known)) if known else None,
         "seconds": seconds,
         **registration.figures,
+        "confidence": confidence.figures(),
+        "warnings": [confidence.warning] if confidence.warning else [],
     }
     log.info("fused %d of %d frames (%s) into %d points", len(views), read, acc.mode, len(points))
     return FusedCloud(

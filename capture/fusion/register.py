@@ -71,6 +71,8 @@ class Registration:
     turn_sign: int
     """+1 when positive turntable angles turn counter-clockwise seen from above, -1 if not."""
     figures: dict[str, object] = field(default_factory=dict)
+    plane: Plane | None = None
+    """The disc plane as registration found it, when it moved it (no disc seen: from motions)."""
 
 
 def icp_pair(source, target, init: np.ndarray, config: FusionConfig) -> PairResult:

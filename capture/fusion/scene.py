@@ -36,6 +36,10 @@ _MIN_RING_SHARE = 0.2
 
 _PARALLEL_DEG = 10.0
 """Planes within this angle of each other are one family (a disc on a table on the floor)."""
+_MOSTLY_PLANE = 0.4
+"""A view whose largest plane holds this share of its points is a scene, not an object alone."""
+_DOMINANT = 0.25
+"""A plane that is not upright must hold this share of the view to be the support."""
 _UPRIGHT_DEG = 70.0
 """A plane whose normal is within this angle of the first camera's up (-y) faces up."""
 _MIN_OBJECT_HEIGHT = 0.01
@@ -231,7 +235,7 @@ def _standing(family: list[_Candidate]) -> list[_Candidate]:
     return kept or family
 
 
-def _choose(found: list[_Candidate], slack_px: float) -> _Candidate:
+def _choose(found: list[_Candidate], slack_px: float, total: int) -> _Candidate | None:
     """The support among planes that hold an object near the centre.
 
     Parallel planes (floor, table, disc) hold the same object: of each such family the plane
@@ -253,7 +257,13 @@ def _choose(found: list[_Candidate], slack_px: float) -> _Candidate:
             families.append([c])
     heads = [min(_standing(fam), key=lambda c: c.seed_height) for fam in families]
     upright = [c for c in heads if -float(c.plane.normal[1]) > np.cos(np.radians(_UPRIGHT_DEG))]
-    return max(upright or heads, key=lambda c: len(c.members))
+    if not upright:
+        # Only a dominant surface (a disc filmed from straight above) may then hold the object;
+        # small tilted patches holding bumps are faces of an object alone in view.
+        upright = [c for c in heads if c.inliers.sum() >= _DOMINANT * total]
+        if not upright:
+            return None
+    return max(upright, key=lambda c: len(c.members))
 
 
 def find_support(
@@ -262,8 +272,8 @@ def find_support(
     centre_px: np.ndarray,
     viewpoint: np.ndarray,
     config,
-) -> Support:
-    """The turntable plane and the object in the first view.
+) -> Support | None:
+    """The turntable plane and the object in the first view, or None when only an object is.
 
     Args:
         points: (N, 3) float the view's valid points in the common frame.
@@ -277,8 +287,12 @@ def find_support(
     it nearest ``centre_px``; between planes holding the same object (disc, table, floor) the
     one just under it (the object's nearest point to the centre lowest above it) wins.
 
+    A view with no plane in it, or whose planes are all small patches with nothing standing
+    on them (a range scan of the object alone), gives None: the caller then takes the whole
+    view as the object and finds the axis from the motions.
+
     Raises:
-        FusionError: no plane, or nothing standing on any plane.
+        FusionError: a view that is mostly one plane with nothing standing on it.
     """
     full = np.asarray(points, dtype=np.float64)
     if len(full) < 3:
@@ -287,7 +301,7 @@ def find_support(
     pts, px = full[keep], np.asarray(pixels, dtype=np.float64)[keep]
     planes = peel_planes(pts, config.plane_distance, config.plane_iterations, viewpoint)
     if not planes:
-        raise FusionError("no plane found in the first view: is the turntable visible?")
+        return None
     offset = np.linalg.norm(px - np.asarray(centre_px, dtype=np.float64), axis=1)
     found = []
     for plane, mask in planes:
@@ -295,13 +309,17 @@ def find_support(
         cand = _assess(plane, mask, pts, offset, clearance, config)
         if cand is not None:
             found.append(cand)
+    if not found and max(int(m.sum()) for _, m in planes) < _MOSTLY_PLANE * len(pts):
+        return None  # no plane to stand on and no plane dominates: the object alone in view
     if not found:
         raise FusionError(
             f"no object standing on any of the {len(planes)} planes in the first view near the "
             "image centre: is the object on the turntable and in view? (--roi, "
             "--min-depth and --max-depth narrow the search)"
         )
-    chosen = _choose(found, 0.03 * float(np.hypot(*np.ptp(px, axis=0))))
+    chosen = _choose(found, 0.03 * float(np.hypot(*np.ptp(px, axis=0))), len(pts))
+    if chosen is None:
+        return None
     log.info(
         "support plane: %d of %d planes hold an object near the centre; chose one %.3f m "
         "below it with %d inliers", len(found), len(planes), chosen.seed_height,

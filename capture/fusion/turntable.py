@@ -233,6 +233,46 @@ def signed_turn_deg(transform: np.ndarray, axis: np.ndarray) -> float:
     return math.degrees(math.atan2(s, c))
 
 
+def axis_direction(
+    transforms: list[np.ndarray],
+    normal: np.ndarray,
+    weights: list[float] | None = None,
+    min_turn_deg: float = 10.0,
+    max_tilt_deg: float = 5.0,
+) -> np.ndarray | None:
+    """The turntable axis's direction from the rotations of registered views.
+
+    Each (4, 4) motion turning at least ``min_turn_deg`` names its own rotation axis; their
+    weighted mean (weights x sin(turn): larger turns pin the axis better), turned to agree
+    with ``normal`` (3,), is the axis. Returns (3,) unit, or None when no motion turns enough
+    or the mean leans more than ``max_tilt_deg`` off ``normal``.
+    """
+    total = np.zeros(3)
+    for k, t in enumerate(transforms):
+        r = np.asarray(t)[:3, :3]
+        w = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+        length = float(np.linalg.norm(w))  # 2 sin(turn)
+        if length < 1e-9 or rotation_angle_deg(r) < min_turn_deg:
+            continue
+        axis = w / length
+        if axis @ normal < 0:
+            axis = -axis
+        weight = (1.0 if weights is None else float(weights[k])) * min(length / 2.0, 1.0)
+        total += weight * axis
+    if not np.linalg.norm(total) > 0:
+        return None
+    axis = total / np.linalg.norm(total)
+    if math.degrees(math.acos(min(1.0, float(axis @ normal)))) > max_tilt_deg:
+        return None
+    return axis
+
+
+def tilted(plane: Plane, normal: np.ndarray, pivot: np.ndarray) -> Plane:
+    """``plane`` turned to a new unit ``normal`` (3,) through ``pivot`` (3,)."""
+    n = np.asarray(normal, dtype=np.float64)
+    return Plane(normal=n, offset=-float(n @ pivot), noise=plane.noise)
+
+
 def axis_from_motions(
     transforms: list[np.ndarray],
     plane: Plane,
