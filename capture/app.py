@@ -6,6 +6,7 @@ import argparse
 import dataclasses
 import logging
 import platform
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -106,20 +107,39 @@ def run_points(args: argparse.Namespace) -> int:
     return 0
 
 
+def fusion_config(args: argparse.Namespace):
+    """The :class:`FusionConfig` the scene options ask for (checked: a bad value is an error)."""
+    from capture.fusion import FusionConfig
+    from capture.scene_options import parse_roi
+
+    guessed = getattr(args, "angles", None) is not None or getattr(args, "turn_step", None)
+    return FusionConfig(
+        points_target=args.points_target,
+        min_depth=getattr(args, "min_depth", None),
+        max_depth=getattr(args, "max_depth", None),
+        roi=parse_roi(getattr(args, "roi", None)),
+        trust_angles=not guessed,
+    )
+
+
 def fuse_recording(location: str, args: argparse.Namespace, bars: Bars, frames=None):
     """Read (or take) frames and fuse them; returns (FusedCloud, source description, truth)."""
-    from capture.fusion import FusionConfig, fuse
+    from capture.fusion import fuse
+    from capture.scene_options import given_angles, with_angles
     from capture.sources import SourceOptions, open_source
     from capture.synth.truth import load_truth
 
+    config = fusion_config(args)
+    angles = given_angles(getattr(args, "angles", None), getattr(args, "turn_step", None))
     truth = load_truth(location) if frames is None else None
     true_poses = None if truth is None else list(truth.camera_to_object)
-    config = FusionConfig(points_target=args.points_target)
     if frames is not None:
-        return fuse(frames, config, bars, None), {"source": "live"}, None
+        cloud = fuse(with_angles(frames, angles), config, bars, None)
+        return cloud, {"source": "live"}, None
     options = SourceOptions(depth_topic=args.depth_topic, max_frames=args.max_frames)
     with open_source(location, options) as source:
-        cloud = fuse(source, config, bars, true_poses)  # sized: fusion's bar has a total
+        # sized: fusion's bar has a total
+        cloud = fuse(with_angles(source, angles), config, bars, true_poses)
         described = source.describe()
     return cloud, described, truth
 
@@ -183,6 +203,8 @@ def run_replay(args: argparse.Namespace, frames=None) -> int:
     try:
         cloud, described, truth = fuse_recording(args.replay, args, bars, frames)
         bars.close()
+        for line in cloud.figures.get("warnings", []):
+            sys.stderr.write(f"warning: {line}\n")
         generation = mesh_points(cloud.points, args, bars)
     finally:
         bars.close()

@@ -98,6 +98,29 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rec.add_argument("--max-frames", type=int, metavar="N", help="read at most N frames")
 
+    scene = p.add_argument_group(
+        "odd scenes (the turntable is found as the plane the object stands on, the object as "
+        "the blob on it nearest the image centre; these narrow the search)"
+    )
+    scene.add_argument("--min-depth", type=float, metavar="M",
+                       help="ignore pixels nearer than M metres")  # fmt: skip
+    scene.add_argument("--max-depth", type=float, metavar="M",
+                       help="ignore pixels farther than M metres (e.g. a wall behind)")  # fmt: skip
+    scene.add_argument(
+        "--roi", metavar="X0,Y0,X1,Y1",
+        help="pixel region of interest (end-exclusive); the object is looked for in its middle",
+    )  # fmt: skip
+    angles = scene.add_mutually_exclusive_group()
+    angles.add_argument(
+        "--angles", metavar="A0,A1,...",
+        help="turntable angle of each frame in degrees, for recordings without them; a first "
+        "guess that registration refines (within 20 degrees, either sense)",
+    )  # fmt: skip
+    angles.add_argument(
+        "--turn-step", type=float, metavar="DEG",
+        help="equal turn between frames in degrees (frame k at k*DEG); a first guess, as --angles",
+    )  # fmt: skip
+
     live = p.add_argument_group("live scanning")
     live.add_argument(
         "--camera",

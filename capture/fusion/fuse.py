@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 import time
@@ -13,7 +14,7 @@ import numpy as np
 from capture.errors import FusionError
 from capture.frames import DepthFrame
 from capture.fusion.backproject import _check_depth, backproject, pixel_rays, valid_depth_mask
-from capture.fusion.confidence import assess
+from capture.fusion.confidence import assess, contradictions
 from capture.fusion.config import FusionConfig
 from capture.fusion.free import free_registration, release_views
 from capture.fusion.merge import merge_views
@@ -29,6 +30,7 @@ from capture.fusion.register import (
 from capture.fusion.scene import Support, find_support
 from capture.fusion.turntable import (
     Plane,
+    axis_direction,
     axis_from_motions,
     disc_circle,
     fit_plane,
@@ -37,6 +39,8 @@ from capture.fusion.turntable import (
     output_transform,
     rotation_angle_deg,
     rotation_between,
+    signed_turn_deg,
+    tilted,
 )
 from capture.fusion.visibility import reduced_view
 
@@ -427,7 +431,7 @@ def _register(acc: _Views, centre: np.ndarray, config: FusionConfig, progress) -
     if acc.mode == "turntable":
         return turntable_registration(views, plane, centre, config)
     if acc.virtual:
-        return free_registration(views, plane, config, progress)
+        return _register_alone(views, plane, centre, config, progress)
     if acc.mode == "poses":
         transforms = [np.eye(4) for _ in views]
         figures: dict[str, object] = {}
@@ -437,6 +441,70 @@ def _register(acc: _Views, centre: np.ndarray, config: FusionConfig, progress) -
         axis = axis_from_motions([t @ v.initial for t, v in zip(transforms, views)], plane)
         return Registration(transforms, axis, 0, figures)
     return pose_graph_registration(views, plane, centre, config, progress=progress)
+
+
+def _register_alone(views, plane: Plane, centre: np.ndarray, config, progress) -> Registration:
+    """Views of the object alone: the better of two registrations that need no disc.
+
+    Global feature matching (:func:`free_registration`) needs a surface with features; a
+    smooth object gives it none, but turns searched about a guessed axis (the camera's up)
+    and freed by ICP reveal the true axis in their motions, and a second, turn-constrained
+    pass about that axis places the views. The one whose views overlap more wins.
+    """
+    free = free_registration(views, plane, config, progress)
+    loose = pose_graph_registration(views, plane, centre, replace(config, constrain_to_axis=False),
+                                    progress=progress)  # fmt: skip
+    motions = [t @ v.initial for t, v in zip(loose.transforms, views)]
+    direction = axis_direction(motions, plane.normal, max_tilt_deg=60.0)
+    candidates = [free]
+    if direction is not None:
+        low = np.concatenate([_transform(v.reg_points, t) for v, t in zip(views, loose.transforms)])
+        upright = tilted(plane, direction, low[np.argmin(low @ direction)])
+        point = axis_from_motions(motions, upright)
+        pivot = point if point is not None else centre
+        turned = pose_graph_registration(views, upright, pivot, config, progress=progress)
+        candidates.append(replace(turned, plane=upright,
+                                  figures={**turned.figures, "registration": "turns"}))  # fmt: skip
+    # Seen-through shares, not overlaps, judge: a smooth object slid along itself overlaps well.
+    # A smooth object can also slide into itself unseen; a turntable turns one way in steps,
+    # so a sequence that stands still or turns back is not a turntable's.
+    scores = [float(np.mean(contradictions(views, c.transforms, 2.5 * config.icp_distance)))
+              if _turns_like_a_turntable(c) else np.inf for c in candidates]  # fmt: skip
+    if not np.isfinite(min(scores)):
+        raise FusionError(
+            f"could not register the {len(views)} views: no turntable or support plane is in "
+            "view, and neither feature matching nor a turn search gives one-way turns (a "
+            "smooth object alone in view is ambiguous; keep the turntable in view)"
+        )
+    best = candidates[int(np.argmin(scores))]
+    if not _agree(candidates):
+        note = ("no turntable in view: the views were registered by one method only (feature "
+                "matching and turns about the motions' axis disagree); check the cloud")
+        best = replace(best, figures={**best.figures, "alone_warning": note})
+    log.info("object alone: seen through, free %.3f, turns %s", scores[0],
+             f"{scores[1]:.3f}" if len(scores) > 1 else "-")  # fmt: skip
+    return best
+
+
+def _agree(candidates: list[Registration], tolerance_deg: float = 3.0) -> bool:
+    """Whether two registrations turn the views alike (median rotation difference)."""
+    if len(candidates) < 2:
+        return False
+    a, b = candidates[0].transforms, candidates[1].transforms
+    diff = [rotation_angle_deg(x[:3, :3].T @ y[:3, :3]) for x, y in zip(a, b)]
+    return float(np.median(diff)) <= tolerance_deg
+
+
+def _turns_like_a_turntable(registration: Registration) -> bool:
+    """Whether consecutive views turn one way, none by under a quarter of the typical step."""
+    axis = registration.plane.normal if registration.plane is not None else None
+    if axis is None or len(registration.transforms) < 3:
+        return True
+    az = [signed_turn_deg(t, axis) for t in registration.transforms]
+    steps = np.array([(b - a + 180.0) % 360.0 - 180.0 for a, b in itertools.pairwise(az)])
+    typical = float(np.median(np.abs(steps)))
+    return bool(np.all(np.sign(steps) == np.sign(np.median(steps)))
+                and np.all(np.abs(steps) >= 0.25 * typical))
 
 
 def _release(views: list[ViewCloud], registration: Registration, config) -> Registration:
@@ -540,8 +608,9 @@ def fuse(
     if registration.plane is not None:
         plane = registration.plane
     confidence = assess(views, registration.transforms, config.icp_distance)
-    if confidence.warning is not None:
-        log.info("%s", confidence.warning)
+    warnings = [w for w in (confidence.warning, registration.figures.get("alone_warning")) if w]
+    for line in warnings:
+        log.info("%s", line)
     seconds["register"] = time.perf_counter() - t0
     axis_point = registration.axis_point if registration.axis_point is not None else centre
     turn = 0.0
@@ -594,7 +663,7 @@ def fuse(
         "seconds": seconds,
         **registration.figures,
         "confidence": confidence.figures(),
-        "warnings": [confidence.warning] if confidence.warning else [],
+        "warnings": warnings,
     }
     log.info("fused %d of %d frames (%s) into %d points", len(views), read, acc.mode, len(points))
     return FusedCloud(

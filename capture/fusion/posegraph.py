@@ -16,6 +16,7 @@ from capture.fusion.register import (
     _wrap,
     azimuths,
     icp_pair,
+    pair_at,
     sample_rows,
     scan_turn,
 )
@@ -105,6 +106,25 @@ def _initial_turns(
     return turns
 
 
+def _odometry(scanner: _Scanner, clouds, k: int, init: np.ndarray, turn: float,
+              config: FusionConfig) -> PairResult:  # fmt: skip
+    """ICP of view k onto view k - 1 from the searched turn, unless ICP slid away from it.
+
+    Views a quarter turn apart overlap little, and ICP can slide tens of degrees along the
+    surface; a result far from the searched turn that the cameras agree with less than the
+    turn itself is dropped for the turn.
+    """
+    r = icp_pair(clouds[k], clouds[k - 1], init, config)
+    got = signed_turn_deg(r.transform, scanner.normal)
+    if abs(_wrap(got - turn)) <= max(3.0 * config.scan_step_deg, 5.0):
+        return r
+    icp_score, turn_score = scanner.scores(k, k - 1, np.array([got, turn]))
+    if icp_score >= turn_score:
+        return r
+    log.debug("view %d: ICP slid from %.1f to %.1f deg; keeping the searched turn", k, turn, got)
+    return pair_at(clouds[k], clouds[k - 1], init, config)
+
+
 def _loop_candidates(az: np.ndarray, limit: float) -> list[tuple[int, int]]:
     """Pairs (j, i), j in the second half of the sequence after i, whose estimated turns
     (degrees, (N,)) are within ``limit``; for each i only the closest j."""
@@ -147,7 +167,7 @@ def pose_graph_registration(
     odometry: list[PairResult] = []
     for k in range(1, n_views):
         init = rotation_about_axis(centre, plane.normal, turns[k - 1])
-        odometry.append(icp_pair(clouds[k], clouds[k - 1], init, config))
+        odometry.append(_odometry(scanner, clouds, k, init, turns[k - 1], config))
         if progress is not None:
             progress("register", k, n_views - 1)
     chain = [np.eye(4)]
@@ -211,6 +231,9 @@ def pose_graph_registration(
         "loop_closures": len(loops),
         "odometry_fitness_mean": float(np.mean([r.fitness for r in odometry])) if odometry else 0.0,
         "initial_turns_deg": [round(float(t), 2) for t in turns],
+        "odometry_turns_deg": [round(signed_turn_deg(r.transform, plane.normal), 2)
+                               for r in odometry],
+        "final_turns_deg": [round(float(t), 2) for t in azimuths(transforms, plane.normal)],
         **refined,
     }
     return Registration(transforms, axis_point, 0, figures)

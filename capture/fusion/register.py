@@ -92,6 +92,19 @@ def icp_pair(source, target, init: np.ndarray, config: FusionConfig) -> PairResu
     return PairResult(transform, float(result.fitness), float(result.inlier_rmse), np.asarray(info))
 
 
+def pair_at(source, target, transform: np.ndarray, config: FusionConfig) -> PairResult:
+    """A :class:`PairResult` for a given ``transform`` (4, 4): its fitness and information."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    res = reg.evaluate_registration(source, target, config.icp_distance, transform)
+    info = reg.get_information_matrix_from_point_clouds(
+        source, target, config.icp_distance, transform
+    )
+    return PairResult(np.asarray(transform, dtype=np.float64), float(res.fitness),
+                      float(res.inlier_rmse), np.asarray(info))  # fmt: skip
+
+
 def evaluate_pair(source, target, transform: np.ndarray, distance: float) -> tuple[float, float]:
     """(fitness, inlier RMSE) of ``source`` moved by ``transform`` against ``target``."""
     import open3d as o3d
