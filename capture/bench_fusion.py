@@ -290,6 +290,7 @@ def run_case(case: Case, args: argparse.Namespace, mesh: tuple[np.ndarray, np.nd
         "rot_max": float(np.max(errors)),
         "fitness": float(fused.figures["fitness_mean"]),
         "zmin_mm": 1e3 * float(fused.points[:, 2].min()),
+        "warned": "warn" if fused.figures.get("warnings") else "-",
         "seconds": fused.figures["seconds"],
     }
 
@@ -307,6 +308,7 @@ COLUMNS = (
     ("rot max", 7, ("rot_max", "7.3f")),
     ("fit", 5, ("fitness", "5.2f")),
     ("zmin mm", 7, ("zmin_mm", "7.2f")),
+    ("flag", 4, ("warned", ">4")),
 )
 """(title, width (negative: left-aligned), (result key, format)) of each table column."""
 
@@ -367,7 +369,8 @@ def main(argv: list[str] | None = None) -> int:
         print(row + "  " + steps, flush=True)
     print(
         "fuse s: wall clock; cpu s: this process's CPU time (all threads); rotation errors in "
-        "degrees; distances to the ground-truth mesh; zmin: lowest point above the disc"
+        "degrees; distances to the ground-truth mesh; zmin: lowest point above the disc; "
+        "flag: fusion warned that some views are uncertain (report.json fusion.warnings)"
     )
     print("over budget" if slow else "all within budget")
     return 1 if slow else 0

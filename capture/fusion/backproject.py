@@ -142,3 +142,24 @@ def backproject(
     if rays is None:
         rays = pixel_rays(intrinsics)
     return rays[mask] * d[mask][:, None]
+
+
+def depth_noise(depth: np.ndarray, valid: np.ndarray, at_depth: float) -> float:
+    """1 sigma (m) of single pixels' depth at ``at_depth`` metres, from the image itself.
+
+    Inverse depth is linear across a planar patch, so its second difference along image rows
+    is zero there but for noise; a depth error dz shows as dz / z^2. The median absolute
+    second difference (6 = 1 + 4 + 1 noise terms) over valid runs of three pixels, scaled
+    back by ``at_depth``^2, is the noise of a surface at that depth, with a sensor whose noise
+    grows with z^2, as stereo and time-of-flight cameras do. Edges and slopes barely move the
+    median. Returns 0 with fewer than 100 runs.
+    """
+    d = np.asarray(depth, dtype=np.float64)
+    ok = np.asarray(valid, dtype=bool)
+    run = ok[:, :-2] & ok[:, 1:-1] & ok[:, 2:]
+    if run.sum() < 100:
+        return 0.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = np.where(ok, 1.0 / d, 0.0)
+    second = (inv[:, :-2] - 2.0 * inv[:, 1:-1] + inv[:, 2:])[run]
+    return float(1.4826 * np.median(np.abs(second)) / np.sqrt(6.0) * at_depth**2)

@@ -22,7 +22,8 @@ FAIL_OVERLAP = 0.15
 FAIL_SEEN_THROUGH = 0.3
 """... or whose median view has more than this share of its points in others' free space."""
 WEAK_SEEN_THROUGH = 0.15
-"""A view with more than this share of its points seen through by other cameras is weak."""
+"""A view with more than this share of its points seen through by other cameras is weak, and
+so is one seen through over three times as much as the best quarter of the views (and > 6 %)."""
 WEAK_OVERLAP = 0.2
 """A view overlapping less than this, or under half the median view's share, is weak."""
 
@@ -92,8 +93,11 @@ def assess(views: list[ViewCloud], transforms: list[np.ndarray], distance: float
             f"{float(np.median(seen_through)):.0%} where other cameras saw empty space "
             "(symmetric object, too few views, or the object moved on the turntable)"
         )
+    # Seen through far more than the better-placed views are: a view placed wrong, even where
+    # all views see some free-space noise.
+    through_bar = min(WEAK_SEEN_THROUGH, max(0.06, 3.0 * float(np.percentile(seen_through, 25))))
     weak_at = np.flatnonzero((share < max(WEAK_OVERLAP, 0.5 * median))
-                             | (seen_through > WEAK_SEEN_THROUGH))  # fmt: skip
+                             | (seen_through > through_bar))  # fmt: skip
     weak = [int(views[k].index) for k in weak_at]
     warning = None
     if weak:

@@ -13,7 +13,13 @@ import numpy as np
 
 from capture.errors import FusionError
 from capture.frames import DepthFrame
-from capture.fusion.backproject import _check_depth, backproject, pixel_rays, valid_depth_mask
+from capture.fusion.backproject import (
+    _check_depth,
+    backproject,
+    depth_noise,
+    pixel_rays,
+    valid_depth_mask,
+)
 from capture.fusion.confidence import assess, contradictions
 from capture.fusion.config import FusionConfig
 from capture.fusion.free import free_registration, release_views
@@ -246,8 +252,9 @@ class _Views:
         camera = initial[:3, 3]
         if self.plane is None:
             pixels = np.argwhere(valid)[:, ::-1].astype(np.float64)  # (u, v), row-major order
-            self._find_plane(backproject(depth, frame.intrinsics, rays=rays, mask=valid), pixels,
-                             _centre_pixel(frame.intrinsics, cfg.roi), initial)  # fmt: skip
+            raw = backproject(depth, frame.intrinsics, rays=rays, mask=valid)
+            self._find_plane(raw, pixels, _centre_pixel(frame.intrinsics, cfg.roi), initial,
+                             depth, valid)  # fmt: skip
         elif self.mode == "poses":
             initial = self._level(backproject(depth, frame.intrinsics, rays=rays, mask=valid),
                                   initial)  # fmt: skip
@@ -359,7 +366,8 @@ class _Views:
         return fix @ initial
 
     def _find_plane(
-        self, raw: np.ndarray, pixels: np.ndarray, centre_px: np.ndarray, initial: np.ndarray
+        self, raw: np.ndarray, pixels: np.ndarray, centre_px: np.ndarray, initial: np.ndarray,
+        depth: np.ndarray, valid: np.ndarray,
     ) -> None:
         """The disc plane (and rim) from the first view's points ``raw`` (N, 3), camera frame.
 
@@ -377,12 +385,19 @@ class _Views:
         self.disc = disc_circle(self.plane.to_2d(support.inliers))
         # Single pixels' noise on the disc: 1.4826 MAD of their heights near the plane, around
         # the object only (a wall or the floor crossing the plane far away is no disc).
+        # Single pixels' noise where the object stands, two ways, each erring high in its own
+        # way: the spread of the disc's heights (the disc's side and rim, a base below it,
+        # inflate it) and the image's second differences in inverse depth (slopes and edges
+        # do). The smaller is kept.
         sample = pts[:: max(1, len(pts) // 50000)]
         h = self.plane.heights(sample)
         reach = np.linalg.norm(self.plane.to_2d(sample) - self.first_hint, axis=1)
         radius = float(np.max(np.linalg.norm(support.footprint - self.first_hint, axis=1)))
         near = h[(np.abs(h) < 3.0 * cfg.plane_distance) & (reach < max(2.0 * radius, 0.05))]
-        self.pixel_noise = _robust_sigma(near)
+        stand = self.plane.from_2d(self.first_hint) - initial[:3, 3]
+        from_image = depth_noise(depth, valid, float(np.linalg.norm(stand)))
+        from_disc = _robust_sigma(near)
+        self.pixel_noise = min(from_disc, from_image) if from_image > 0 else from_disc
         if cfg.adapt_to_noise:
             self.config = adapted(cfg, self.pixel_noise)
 

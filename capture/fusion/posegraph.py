@@ -30,6 +30,8 @@ from capture.fusion.visibility import turn_scores
 
 log = logging.getLogger(__name__)
 
+_PEAKS = 3
+"""Candidate turns per neighbour pair that ICP starts from."""
 _SCAN_SAMPLES = 400
 """Points of each view scored per candidate turn: enough to rank turns, cheap to project."""
 
@@ -51,7 +53,9 @@ class _Scanner:
         self.samples = [sample_rows(v.reg_points, _SCAN_SAMPLES) for v in views]
         self.centre, self.normal = centre, plane.normal
         self.cap = config.icp_distance
-        self.surface, self.free = 1.5 * config.icp_distance, 2.5 * config.icp_distance
+        # Tight for a confirmation (a smooth object turned wrong still lies within a loose
+        # band of itself), loose for a contradiction (the axis guess may be a little off).
+        self.surface, self.free = 0.75 * config.icp_distance, 2.5 * config.icp_distance
 
     def scores(self, source: int, target: int, angles: np.ndarray) -> np.ndarray:
         """(A,) how well each turn (degrees) lays view ``source`` onto ``target`` (high: well)."""
@@ -72,57 +76,75 @@ class _Scanner:
 
 def _initial_turns(
     scanner: _Scanner, n_views: int, config: FusionConfig, nominal: list[float] | None = None
-) -> list[float]:
-    """Turn (degrees) about the first-guess axis that best lays view k onto view k - 1.
+) -> list[list[float]]:
+    """Candidate turns (degrees, best first) about the first-guess axis laying view k onto k - 1.
 
     Without ``nominal`` angles the whole circle (up to ``max_step_deg`` either way) is
     searched; with them, ``angle_window_deg`` around the turn they predict, in either sense
-    (a user's angles may count the other way). A turntable turns one way: turns against the
-    majority sense are searched again on the majority's side only (a symmetric object can
-    fool the first search).
+    (a user's angles may count the other way). A turntable turns one way: once the majority
+    sense is known, only turns of that sense are kept (a symmetric object can fool a search).
+    Each pair keeps its best few separate peaks: a smooth object scores a wrong turn nearly as
+    well as the right one, and ICP from each tells them apart.
     """
     step = config.scan_step_deg
     reach = min(config.max_step_deg, 180.0)
     # The whole circle once (-180 and 180 are the same turn), or up to +-reach.
     full = np.arange(-reach, reach + (0.0 if reach >= 180.0 else 0.5 * step), step)
     window = np.arange(-config.angle_window_deg, config.angle_window_deg + 0.5 * step, step)
-    candidates = []
+    grids = []
     for k in range(1, n_views):
         if nominal is None:
-            candidates.append(full)
+            grids.append(full)
         else:
             gap = _wrap(nominal[k - 1] - nominal[k])
             both = np.concatenate([gap + window, -gap + window])
-            candidates.append(np.array([_wrap(a) for a in both]))
-    turns = [scanner.best(k, k - 1, candidates[k - 1]) for k in range(1, n_views)]
-    sense = np.sign(np.median(turns)) if turns else 0.0
-    if sense == 0:
-        return turns
-    for k, t in enumerate(turns):
-        if np.sign(t) != sense:
-            side = candidates[k][np.sign(candidates[k]) == sense]
-            if len(side):
-                turns[k] = scanner.best(k + 1, k, side)
-    return turns
+            grids.append(np.array([_wrap(a) for a in both]))
+    scores = [scanner.scores(k, k - 1, grids[k - 1]) for k in range(1, n_views)]
+    best = [float(g[int(np.argmax(sc))]) for g, sc in zip(grids, scores)]
+    sense = np.sign(np.median(best)) if best else 0.0
+    out = []
+    for g, sc in zip(grids, scores):
+        if sense != 0 and np.any(np.sign(g) == sense):
+            keep = np.sign(g) == sense
+            g, sc = g[keep], sc[keep]
+        out.append(_peaks(g, sc, _PEAKS, 3.0 * step))
+    return out
 
 
-def _odometry(scanner: _Scanner, clouds, k: int, init: np.ndarray, turn: float,
+def _peaks(angles: np.ndarray, scores: np.ndarray, n: int, apart: float) -> list[float]:
+    """The ``n`` best-scoring angles at least ``apart`` degrees from each other."""
+    chosen: list[float] = []
+    for i in np.argsort(-scores):
+        a = float(angles[i])
+        if all(abs(_wrap(a - c)) >= apart for c in chosen):
+            chosen.append(a)
+            if len(chosen) == n:
+                break
+    return chosen
+
+
+def _odometry(scanner: _Scanner, clouds, k: int, turns: list[float],
               config: FusionConfig) -> PairResult:  # fmt: skip
-    """ICP of view k onto view k - 1 from the searched turn, unless ICP slid away from it.
+    """ICP of view k onto view k - 1 from each candidate turn; the best converged one.
 
     Views a quarter turn apart overlap little, and ICP can slide tens of degrees along the
-    surface; a result far from the searched turn that the cameras agree with less than the
-    turn itself is dropped for the turn.
+    surface. Each start's result is judged by its ICP fitness plus the cameras' agreement
+    (the turn score) at the turn it converged to; a result that slid far from its start
+    counts only when it still scores at least as well as the start.
     """
-    r = icp_pair(clouds[k], clouds[k - 1], init, config)
-    got = signed_turn_deg(r.transform, scanner.normal)
-    if abs(_wrap(got - turn)) <= max(3.0 * config.scan_step_deg, 5.0):
-        return r
-    icp_score, turn_score = scanner.scores(k, k - 1, np.array([got, turn]))
-    if icp_score >= turn_score:
-        return r
-    log.debug("view %d: ICP slid from %.1f to %.1f deg; keeping the searched turn", k, turn, got)
-    return pair_at(clouds[k], clouds[k - 1], init, config)
+    best: tuple[float, PairResult] | None = None
+    for turn in turns:
+        init = rotation_about_axis(scanner.centre, scanner.normal, turn)
+        r = icp_pair(clouds[k], clouds[k - 1], init, config)
+        got = signed_turn_deg(r.transform, scanner.normal)
+        here, start = scanner.scores(k, k - 1, np.array([got, turn]))
+        if abs(_wrap(got - turn)) > max(3.0 * config.scan_step_deg, 5.0) and here < start:
+            r, here = pair_at(clouds[k], clouds[k - 1], init, config), start
+        value = r.fitness + here
+        if best is None or value > best[0]:
+            best = (value, r)
+    assert best is not None
+    return best[1]
 
 
 def _loop_candidates(az: np.ndarray, limit: float) -> list[tuple[int, int]]:
@@ -166,8 +188,7 @@ def pose_graph_registration(
     turns = _initial_turns(scanner, n_views, config, nominal)
     odometry: list[PairResult] = []
     for k in range(1, n_views):
-        init = rotation_about_axis(centre, plane.normal, turns[k - 1])
-        odometry.append(_odometry(scanner, clouds, k, init, turns[k - 1], config))
+        odometry.append(_odometry(scanner, clouds, k, turns[k - 1], config))
         if progress is not None:
             progress("register", k, n_views - 1)
     chain = [np.eye(4)]
@@ -230,7 +251,7 @@ def pose_graph_registration(
     figures = {
         "loop_closures": len(loops),
         "odometry_fitness_mean": float(np.mean([r.fitness for r in odometry])) if odometry else 0.0,
-        "initial_turns_deg": [round(float(t), 2) for t in turns],
+        "initial_turns_deg": [round(float(t[0]), 2) for t in turns],
         "odometry_turns_deg": [round(signed_turn_deg(r.transform, plane.normal), 2)
                                for r in odometry],
         "final_turns_deg": [round(float(t), 2) for t in azimuths(transforms, plane.normal)],
