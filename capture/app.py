@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
+import os
 import platform
+import time
 from pathlib import Path
 
 import numpy as np
@@ -17,11 +19,15 @@ log = logging.getLogger(__name__)
 
 
 def _reference(args: argparse.Namespace):
+    from img_core.budget import check_reference_budget
     from img_core.io import read_mesh
     from img_core.reference import icosphere_reference, mesh_reference
 
     if args.reference:
-        return mesh_reference(*read_mesh(args.reference))
+        vertices, faces = read_mesh(args.reference)
+        check_reference_budget(len(vertices))
+        return mesh_reference(vertices, faces)
+    check_reference_budget(args.ref_vertices)  # before building it: a large one takes minutes
     return icosphere_reference(args.ref_vertices)
 
 
@@ -49,6 +55,10 @@ def mesh_report(generation, points: np.ndarray) -> dict[str, object]:
     from img_core import metrics
 
     faces = generation.faces
+    # Distances in the centred frame (float64 centre): a cloud far from the origin keeps its
+    # digits when the metrics turn coordinates into float32.
+    centre = generation.normalization.centre
+    points = np.asarray(points, dtype=np.float64) - centre
     stages = []
     for s in generation.stages:
         stages.append(
@@ -57,7 +67,7 @@ def mesh_report(generation, points: np.ndarray) -> dict[str, object]:
                 "seconds": round(s.seconds, 3),
                 "loss": s.loss,
                 "cloud_to_mesh_mean": float(
-                    metrics.point_to_mesh(points, s.vertices, faces).mean()
+                    metrics.point_to_mesh(points, s.vertices - centre, faces).mean()
                 ),
                 "self_intersections": s.self_intersections(faces),
                 **s.details,
@@ -89,18 +99,80 @@ def write_mesh_outputs(stage_dir: Path, generation) -> None:
         write_mesh_ply(stage_dir / f"mesh_{s.name}.ply", s.vertices, generation.faces)
 
 
-def run_points(args: argparse.Namespace) -> int:
-    from img_core.io import atomic_outputs, read_points, write_json
+def reduce_points(points: np.ndarray, target: int) -> tuple[np.ndarray, dict[str, object]]:
+    """A cloud larger than ``target`` farthest-point sampled down to it, as fusion reduces its
+    cloud (0: keep every point); returns the points and the report's ``reduction`` entry.
 
-    points = read_points(args.points)
+    iMG is meant for a few thousand points: its Sinkhorn matching and local clouds grow with
+    the count (300,000 points took minutes and gigabytes to no better mesh)."""
+    n = len(points)
+    facts: dict[str, object] = {"input_points": n, "points_target": target, "method": "none"}
+    if target <= 0 or n <= target:
+        return points, facts
+    import open3d as o3d
+
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    kept = np.asarray(cloud.farthest_point_down_sample(target).points, dtype=np.float64)
+    log.warning("reduced the cloud from %d to %d points (farthest-point sampling; "
+                "--points-target 0 keeps all)", n, len(kept))
+    return kept, {**facts, "method": "farthest_point", "kept_points": len(kept)}
+
+
+TEST_PAUSE = "IMG_CAPTURE_TEST_PAUSE"
+"""Test hook, an environment variable: the stage (reading, fusion, global, coarse, fine,
+writing) at which a run logs ``test hook: paused at STAGE`` and sleeps up to a minute, so that
+a test can interrupt it there. Unset in normal use."""
+
+
+def pause_for_tests(stage: str) -> None:
+    if os.environ.get(TEST_PAUSE) == stage:
+        log.warning("test hook: paused at %s", stage)
+        time.sleep(60.0)
+
+
+class _PausingProgress:
+    """Progress callback that also calls :func:`pause_for_tests` once per stage."""
+
+    def __init__(self, inner: Bars) -> None:
+        self.inner = inner
+        self.seen: set[str] = set()
+
+    def __call__(self, task: str, done: int, total: int) -> None:
+        self.inner(task, done, total)
+        stage = task.split(" ")[0]
+        if task == "fuse views":
+            stage = "fusion" if total and done >= total else "reading"
+        if stage not in self.seen:
+            self.seen.add(stage)
+            pause_for_tests(stage)
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+def progress_bars(args: argparse.Namespace):
+    """The CLI's progress (:class:`Bars`), with the test hook when :data:`TEST_PAUSE` is set."""
     bars = Bars(enabled=not args.quiet)
+    return _PausingProgress(bars) if os.environ.get(TEST_PAUSE) else bars
+
+
+def run_points(args: argparse.Namespace) -> int:
+    from img_core.io import atomic_outputs, check_outdir, read_points, write_json
+    from img_core.validate import check_cloud
+
+    check_outdir(args.output)
+    points, reduction = reduce_points(check_cloud(read_points(args.points)), args.points_target)
+    pause_for_tests("reading")
+    bars = progress_bars(args)
     try:
         generation = mesh_points(points, args, bars)
     finally:
         bars.close()
-    report = {"mode": "points", "input": str(args.points), **mesh_report(generation, points)}
+    report = {"mode": "points", "input": str(args.points), "reduction": reduction,
+              **mesh_report(generation, points)}
     with atomic_outputs(args.output) as stage:
         write_mesh_outputs(stage, generation)
+        pause_for_tests("writing")
         write_json(stage / "report.json", report)
     log.info("wrote %s", args.output)
     return 0
@@ -175,11 +247,12 @@ def replay_report(cloud, described, generation, args, truth) -> dict[str, object
 
 
 def run_replay(args: argparse.Namespace, frames=None) -> int:
-    from img_core.io import atomic_outputs, write_json, write_points_ply
+    from img_core.io import atomic_outputs, check_outdir, write_json, write_points_ply
 
     if args.truth and not Path(args.truth).is_file():
         raise CaptureError(f"truth mesh not found: {args.truth}")
-    bars = Bars(enabled=not args.quiet)
+    check_outdir(args.output)
+    bars = progress_bars(args)
     try:
         cloud, described, truth = fuse_recording(args.replay, args, bars, frames)
         bars.close()
@@ -190,6 +263,7 @@ def run_replay(args: argparse.Namespace, frames=None) -> int:
     with atomic_outputs(args.output) as stage:
         write_points_ply(stage / "cloud.ply", cloud.points, cloud.normals)
         write_mesh_outputs(stage, generation)
+        pause_for_tests("writing")
         write_json(stage / "report.json", report)
     return 0
 

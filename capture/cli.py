@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import sys
 from collections.abc import Sequence
 
@@ -127,12 +128,42 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+MAX_EPOCHS_SCALE = 10.0
+"""Largest ``--epochs-scale``: ten times the paper's training is far past where it converged."""
+
+
+def check_options(args: argparse.Namespace) -> None:
+    """Ranges argparse does not check, each refused with one message naming the option."""
+    def need(ok: bool, message: str) -> None:
+        if not ok:
+            raise CaptureError(message)
+
+    need(args.threads >= 0, f"--threads must be >= 0, got {args.threads}")
+    need(args.max_frames is None or args.max_frames >= 1,
+         f"--max-frames must be >= 1, got {args.max_frames}")
+    need(args.points_target >= 0, f"--points-target must be >= 0, got {args.points_target}")
+    need(bool(args.points) or args.points_target > 0,
+         "--points-target 0 (keep every point) applies to --points; fusion needs a size")
+    need(0 < args.epochs_scale <= MAX_EPOCHS_SCALE,
+         f"--epochs-scale must be > 0 and <= {MAX_EPOCHS_SCALE:g}, got {args.epochs_scale}")
+    need(0 <= args.seed < 2**63, f"--seed must be in 0 .. 2^63-1, got {args.seed}")
+    n = math.isqrt(max(args.ref_vertices - 2, 0) // 10)
+    need(args.ref_vertices >= 12 and 10 * n * n + 2 == args.ref_vertices,
+         f"--ref-vertices must be 10*n^2+2 (642, 2562, 10242, 36002, ...), got "
+         f"{args.ref_vertices}")
+    if not args.reference:
+        from img_core.budget import check_reference_budget
+
+        check_reference_budget(args.ref_vertices)  # up front: not after minutes of fusion
+    need(args.views >= 3, f"--views must be >= 3, got {args.views}")
+    need(0 <= args.settle <= 3600, f"--settle must be 0 .. 3600 seconds, got {args.settle}")
+
+
 def _run(args: argparse.Namespace) -> int:
     # Imported here so that `--help` stays fast and never imports torch or open3d.
     from capture import app
 
-    if args.threads < 0:
-        raise CaptureError(f"--threads must be >= 0, got {args.threads}")
+    check_options(args)
     if args.threads:
         import torch
 

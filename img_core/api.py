@@ -19,8 +19,9 @@ from img_core.global_map import global_mapping
 from img_core.holes import fill_holes
 from img_core.metrics import self_intersections
 from img_core.mlp import Progress
-from img_core.normalize import Normalization, check_points, fit_normalization
+from img_core.normalize import Normalization, fit_normalization
 from img_core.reference import ReferenceMesh, icosphere_reference
+from img_core.validate import check_cloud
 
 log = logging.getLogger(__name__)
 
@@ -166,7 +167,7 @@ def generate(
     """
     cfg = config or ImgConfig()
     names = check_stages(stages)
-    pts = check_points(points)
+    pts = check_cloud(points)
     ref = reference or icosphere_reference(2562, cfg.tau_a)
     dev = resolve_device(device)
     low = resolve_precision(cfg.precision, dev)

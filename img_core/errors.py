@@ -9,3 +9,7 @@ class ImgError(Exception):
 
 class InputError(ImgError):
     """The point cloud or reference mesh given to iMG is unusable (empty, non-finite, too small)."""
+
+
+class OutputError(ImgError):
+    """An output folder cannot be written: a file in its place, no permission, a full disk."""

@@ -4,14 +4,21 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
+import os
 import shutil
+import signal
 import tempfile
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
-from img_core.errors import InputError
+from img_core.cloud_files import read_pcd_points, read_ply_points
+from img_core.errors import InputError, OutputError
+
+log = logging.getLogger(__name__)
 
 POINT_SUFFIXES = (".ply", ".pcd", ".xyz", ".xyzn", ".pts", ".obj", ".off", ".stl")
 
@@ -34,12 +41,14 @@ def read_points(path: str | Path) -> np.ndarray:
             import trimesh
 
             pts = np.asarray(trimesh.load(p, force="mesh", process=False).vertices)
+        elif suffix == ".ply":
+            pts = read_ply_points(p)
         else:
-            import open3d as o3d
-
-            pts = np.asarray(o3d.io.read_point_cloud(str(p)).points)
+            pts = read_pcd_points(p)
     except InputError:
         raise
+    except MemoryError:
+        raise InputError(f"cannot read point cloud {p}: it does not fit in memory") from None
     except Exception as exc:
         raise InputError(f"cannot read point cloud {p}: {exc}".splitlines()[0]) from exc
     if pts.size == 0:
@@ -79,13 +88,33 @@ def read_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     return v, f
 
 
+FLOAT32_ROUND_OFF = 1e-5
+"""Largest float32 round-off, as a share of a cloud's or mesh's extent, that its file may
+carry; farther from the origin than that (about 170 extents) coordinates are written as
+double."""
+
+
+def _coordinate_type(x: np.ndarray) -> tuple[str, str]:
+    """The numpy code and PLY name of the coordinates' type: float, or double where float32
+    would round a shape that lies far from the origin (an offset of 1e7 m on a 0.1 m object)."""
+    a = np.asarray(x, dtype=np.float64)
+    if a.size == 0 or not np.isfinite(a).all():
+        return "<f4", "float"
+    span = float(np.ptp(a, axis=0).max())
+    offset = float(np.abs(a).max())
+    if offset * 2.0**-24 > FLOAT32_ROUND_OFF * span:
+        return "<f8", "double"
+    return "<f4", "float"
+
+
 def write_mesh_ply(path: str | Path, vertices: np.ndarray, faces: np.ndarray) -> None:
     """Binary little-endian PLY, vertex order and triangles exactly as given."""
-    v = np.ascontiguousarray(vertices, dtype="<f4")
+    code, name = _coordinate_type(vertices)
+    v = np.ascontiguousarray(vertices, dtype=code)
     f = np.asarray(faces, dtype="<i4")
     header = (
         "ply\nformat binary_little_endian 1.0\ncomment img-capture isomorphic mesh\n"
-        f"element vertex {len(v)}\nproperty float x\nproperty float y\nproperty float z\n"
+        f"element vertex {len(v)}\nproperty {name} x\nproperty {name} y\nproperty {name} z\n"
         f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n"
     )
     rec = np.zeros(len(f), dtype=[("n", "u1"), ("i", "<i4", (3,))])
@@ -101,12 +130,13 @@ def write_points_ply(
     path: str | Path, points: np.ndarray, normals: np.ndarray | None = None
 ) -> None:
     """Binary PLY point cloud (optionally with normals)."""
-    p = np.ascontiguousarray(points, dtype="<f4")
-    props = "property float x\nproperty float y\nproperty float z\n"
+    code, name = _coordinate_type(points)
+    p = np.ascontiguousarray(points, dtype=code)
+    props = f"property {name} x\nproperty {name} y\nproperty {name} z\n"
     data = p
     if normals is not None:
-        props += "property float nx\nproperty float ny\nproperty float nz\n"
-        data = np.ascontiguousarray(np.hstack([p, np.asarray(normals, dtype="<f4")]))
+        props += f"property {name} nx\nproperty {name} ny\nproperty {name} nz\n"
+        data = np.ascontiguousarray(np.hstack([p, np.asarray(normals, dtype=code)]))
     header = (
         "ply\nformat binary_little_endian 1.0\ncomment img-capture fused cloud\n"
         f"element vertex {len(p)}\n{props}end_header\n"
@@ -132,23 +162,87 @@ def _json_default(obj: object) -> object:
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
 
 
+def check_outdir(outdir: str | Path) -> Path:
+    """Refuse, before any work, an output folder that cannot be written: a file (or a file
+    among its parents) in its place, or a folder it would go in that we may not write to."""
+    out = Path(outdir)
+    if out.exists() and not out.is_dir():
+        raise OutputError(f"output folder {out} is an existing file, not a folder")
+    probe = out
+    while not probe.exists():
+        if probe.parent == probe:
+            break
+        probe = probe.parent
+    if probe.exists() and not probe.is_dir():
+        raise OutputError(f"cannot create output folder {out}: {probe} is a file")
+    parent = out.parent if out.exists() else probe
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise OutputError(f"cannot write to {parent}: permission denied")
+    if out.exists() and not os.access(out, os.W_OK | os.X_OK):
+        raise OutputError(f"cannot write to output folder {out}: permission denied")
+    return out
+
+
 @contextlib.contextmanager
 def atomic_outputs(outdir: str | Path) -> Iterator[Path]:
     """Stage outputs in a temporary folder beside ``outdir``; move them in only on success.
 
     On an exception (or Ctrl-C) the staging folder is removed and ``outdir`` is untouched.
-    Existing files in ``outdir`` that the run does not produce are left alone.
+    Existing files in ``outdir`` that the run does not produce are left alone. Any OS error
+    (permission, a full disk, a file in the folder's place) becomes one :class:`OutputError`.
+    Ctrl-C during the final moves (renames on one file system: milliseconds) is held until
+    they are done, so ``outdir`` never holds some new files and some old ones.
     """
-    out = Path(outdir)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    out = check_outdir(outdir)
     try:
-        yield stage
-        out.mkdir(parents=True, exist_ok=True)
-        for item in sorted(stage.iterdir()):
-            item.replace(out / item.name)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    except OSError as exc:
+        raise OutputError(f"cannot create output folder {out}: {_reason(exc)}") from None
+    try:
+        try:
+            yield stage
+        except OSError as exc:
+            raise OutputError(f"cannot write outputs for {out}: {_reason(exc)}") from None
+        with _held_interrupts():
+            try:
+                out.mkdir(parents=True, exist_ok=True)
+                items = sorted(stage.iterdir())
+                for item in items:
+                    target = out / item.name
+                    if target.is_dir() and not target.is_symlink():
+                        raise OutputError(f"cannot write {target}: a folder is in its place")
+                for item in items:
+                    item.replace(out / item.name)
+            except OSError as exc:
+                raise OutputError(f"cannot write to output folder {out}: {_reason(exc)}") \
+                    from None
     finally:
         shutil.rmtree(stage, ignore_errors=True)
+
+
+def _reason(exc: OSError) -> str:
+    """An OS error in a few words: its strerror and the file it names."""
+    what = exc.strerror or type(exc).__name__
+    return f"{what} ({exc.filename})" if exc.filename else what
+
+
+@contextlib.contextmanager
+def _held_interrupts() -> Iterator[None]:
+    """Hold SIGINT (Ctrl-C) for the block; re-deliver it after, as KeyboardInterrupt.
+
+    Only in the main thread, where Python's signal handlers run; elsewhere a no-op."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if caught:
+        log.warning("interrupted after the outputs were written")
 
 
 def _text_points(path: Path) -> np.ndarray:

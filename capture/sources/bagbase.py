@@ -13,7 +13,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from capture.errors import RecordingError
+from capture.errors import CaptureError, RecordingError
 from capture.frames import DepthFrame, Intrinsics
 from capture.sources import rosmsg
 from capture.sources.baglayout import BagLayout, Topic, find_info, find_layout
@@ -81,6 +81,13 @@ class BagSource(FrameSource):
         self._reader = reader
         try:
             self._discover()
+        except RecordingError:
+            self.close()
+            raise
+        except Exception as err:  # fields of unexpected types in a damaged file
+            self.close()
+            raise RecordingError(f"truncated or damaged recording {self.where}: "
+                                 f"{type(err).__name__}: {err}") from None
         except BaseException:
             self.close()
             raise
@@ -108,7 +115,14 @@ class BagSource(FrameSource):
             self._first(lay.info), lay.info.msgtype, self.ros2
         )
         if lay.depth_unit_topic is not None and (raw := self._peek(lay.depth_unit_topic)):
-            unit = rosmsg.decode_scalar(raw, lay.depth_unit_topic.msgtype, self.ros2)
+            try:
+                unit = rosmsg.decode_scalar(raw, lay.depth_unit_topic.msgtype, self.ros2)
+            except (ValueError, UnicodeDecodeError) as err:
+                raise RecordingError(f"unreadable depth unit on {lay.depth_unit_topic.name} in "
+                                     f"{self.where}: {err}") from None
+            if not (np.isfinite(unit) and unit > 0):
+                raise RecordingError(f"depth unit on {lay.depth_unit_topic.name} in "
+                                     f"{self.where} must be a positive number, got {unit}")
             self.depth_unit = _float32_clean(unit)
         elif lay.depth_encoding != "32FC1" and not lay.depth_encoding.startswith("32FC1"):
             self.depth_unit = 0.001  # ROS convention for 16-bit depth: millimetres
@@ -179,6 +193,11 @@ class BagSource(FrameSource):
         self.open()
         try:
             yield from self._frames()
+        except CaptureError:
+            raise
+        except Exception as err:  # a message of unexpected content in a damaged file
+            raise RecordingError(f"truncated or damaged recording {self.where}: "
+                                 f"{type(err).__name__}: {err}") from None
         finally:
             if opened_here:
                 self.close()

@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import abc
+import logging
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import ClassVar
 
-from capture.errors import RecordingError
+from capture.errors import CaptureError, RecordingError
 from capture.frames import DepthFrame
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -56,18 +59,37 @@ class FrameSource(abc.ABC):
         """Release what :meth:`open` acquired."""
 
     def __enter__(self) -> FrameSource:
-        self.open()
+        try:
+            self.open()
+        except CaptureError:
+            raise
+        except Exception as err:  # the boundary: a damaged file is one RecordingError
+            self.close()
+            raise self.damaged(err) from None
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+    def damaged(self, err: Exception) -> RecordingError:
+        """The one-line error for an unexpected failure while reading: the file is damaged
+        (or of a layout we do not know); the traceback goes to the debug log."""
+        log.debug("reading %s failed", self.location, exc_info=err)
+        detail = (str(err).splitlines() or [""])[0][:200]
+        return RecordingError(f"cannot read {self.location}: truncated or damaged "
+                              f"({type(err).__name__}: {detail})")
 
     @abc.abstractmethod
     def frames(self) -> Iterator[DepthFrame]:
         """Yield frames one at a time, never loading the whole recording."""
 
     def __iter__(self) -> Iterator[DepthFrame]:
-        return self.frames()
+        try:
+            yield from self.frames()
+        except CaptureError:
+            raise
+        except Exception as err:
+            raise self.damaged(err) from None
 
     def __len__(self) -> int:
         """Frame count when known cheaply (for progress bars); 0 when unknown."""
