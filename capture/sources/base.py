@@ -122,6 +122,10 @@ def open_source(location: str | Path, options: SourceOptions | None = None) -> F
         if cls.accepts(location):
             return cls(location, options)
     known = sorted({s for c in SOURCES for s in c.suffixes})
+    if Path(text).is_dir():
+        raise RecordingError(
+            f"unsupported recording folder {text!r}: expected a ROS2 bag folder (metadata.yaml) "
+            "or a Stray Scanner export (depth/ and odometry.csv; camera_matrix.csv)")
     raise RecordingError(
         f"unsupported recording {text!r}: expected one of {', '.join(known) or '(none registered)'}"
     )
