@@ -252,4 +252,7 @@ def _text_points(path: Path) -> np.ndarray:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # numpy warns on empty files; we raise
         data = np.loadtxt(path, ndmin=2, comments=("#", "//"))
+    if data.size and data.shape[1] < 3:
+        raise InputError(f"cannot read point cloud {path}: its rows hold {data.shape[1]} "
+                         "numbers, x y z needs 3")
     return data[:, :3] if data.size else np.zeros((0, 3))

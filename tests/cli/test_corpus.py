@@ -124,6 +124,8 @@ cloud("pcd-no-z", ".pcd", _pcd_header(600, "ascii", "x y") + b"1 2\n" * 600, "no
 cloud("pcd-unknown-data", ".pcd", _pcd_header(1, "zipped") + b"\0" * 12, "unknown PCD DATA")
 cloud("pcd-garbage", ".pcd", bytes(range(256)) * 4, "cannot read")
 cloud("xyz-ragged", ".xyz", _rows(S) + b"0.1 0.2\n", "cannot read")
+cloud("xyz-two-columns", ".xyz", b"0.1 0.2\n" * 300, "hold 2 numbers")  # found by fuzzing
+cloud("xyz-one-number", ".xyz", b"5\n", "hold 1 numbers")  # found by fuzzing
 cloud("xyz-binary", ".xyz", bytes(range(256)) * 8, "cannot read")
 cloud("obj-malformed", ".obj", b"v 1 2 x\n", "malformed")
 cloud("obj-faces-only", ".obj", b"f 1 2 3\n", "no points")
@@ -139,6 +141,11 @@ cloud("five-distinct", ".xyz", _rows(np.repeat(S[:5], 100, axis=0)), "only 5 dis
 cloud("scaled-1e25", ".xyz", lambda: _rows(S * 1e25), "float32")
 cloud("tiny-1e-20", ".xyz", lambda: _rows(S * 1e-20), "float32")
 cloud("offset-1e14", ".xyz", lambda: _rows(S + 1e14), "move it near the origin")
+
+
+@case("fuzz-xyz-one-column", 1, "x y z needs 3")
+def _(tmp, samples):
+    return ["--points", str(CORPUS / "fuzz-xyz-one-column.xyz")]
 
 
 @case("points-is-a-folder", 1, "not found")
