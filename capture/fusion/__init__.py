@@ -1,7 +1,11 @@
 """Fusion: turntable depth views -> one upright, turntable-centred point cloud (Open3D, numpy).
 
-``backproject`` turns depth images into points, ``turntable`` finds the disc plane, the object
-and the axis, ``register`` / ``posegraph`` align the views, ``merge`` makes one cloud of them,
+In data-flow order: ``backproject`` turns depth images into points; ``scene`` finds the
+turntable as the plane the object stands on, and the object on it (``turntable`` holds the
+plane, footprint and axis geometry); ``visibility`` keeps what each camera saw, to score
+placements by free space; ``register`` / ``posegraph`` align the views by turns about the axis,
+``refine`` refines them jointly, ``free`` registers without a turntable model (the object alone
+in view, or moved on the disc); ``confidence`` judges the result; ``merge`` makes one cloud;
 ``fuse`` runs the stage.
 """
 
