@@ -169,3 +169,43 @@ def test_region_of_interest(mesh) -> None:
         fuse(frames, FusionConfig(roi=(400, 10, 500, 100)))
     with pytest.raises(FusionError, match="roi"):
         FusionConfig(roi=(10, 10, 5, 20))
+
+
+def _stanford(**fields):
+    from capture.synth import stanford
+
+    if not stanford.has_stanford_data():
+        pytest.skip("no Stanford scans (../shared/benchmarks/stanford-bunny)")
+    config = stanford.StanfordConfig(color=False, **fields)
+    rec = stanford.convert(None, config)
+    return rec
+
+
+def _stanford_distance(fused, rec) -> np.ndarray:
+    to_obj = rec.camera_to_object[fused.reference] @ np.linalg.inv(fused.transform)
+    pts = fused.points @ to_obj[:3, :3].T + to_obj[:3, 3]
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(rec.truth_vertices.astype(np.float32)),
+                        o3d.core.Tensor(rec.truth_faces.astype(np.uint32)))  # fmt: skip
+    return scene.compute_distance(o3d.core.Tensor(pts.astype(np.float32))).numpy()
+
+
+@pytest.mark.parametrize("given", [None, (0.0, 45.0, 90.0, 180.0, 270.0, 315.0)],
+                         ids=["no-angles", "nominal-angles"])  # fmt: skip
+def test_the_stanford_bunny_real_scans(given) -> None:
+    """Six real Cyberware range scans, no angles recorded (or the files' nominal ones)."""
+    rec = _stanford()
+    frames = list(rec.frames)
+    if given is not None:
+        frames = [dataclasses.replace(f, turntable_deg=a) for f, a in zip(frames, given)]
+    fused = fuse(frames, FusionConfig(trust_angles=False), true_poses=list(rec.camera_to_object))
+    dist = _stanford_distance(fused, rec)
+    assert dist.mean() < (0.6e-3 if given is None else 0.4e-3)
+    assert max(v.rotation_error_deg for v in fused.views) < 1.0
+
+
+def test_the_stanford_scans_where_they_were_registered_with_no_disc() -> None:
+    """The scans placed by bun.conf (two were moved on the turntable), nothing else in view."""
+    rec = _stanford(placement="registered", disc=False)
+    fused = fuse(list(rec.frames), true_poses=list(rec.camera_to_object))
+    assert _stanford_distance(fused, rec).mean() < 0.6e-3
