@@ -11,9 +11,13 @@ setup:
 demo: setup
 	$(VENV)/bin/img-capture --replay recordings/sample_turntable.bag -o $(OUT)
 
-test: setup
-	$(PY) -m ruff check capture img_core tests
+test: lint
 	OMP_NUM_THREADS=$${OMP_NUM_THREADS:-1} $(PY) -m pytest
+
+# The lint step: style, then the import layers of img_core (pyproject.toml [tool.importlinter]).
+lint: setup
+	$(PY) -m ruff check capture img_core tests
+	$(VENV)/bin/lint-imports
 
 bench: setup
 	$(PY) -m img_core.bench

@@ -29,7 +29,7 @@ def mesh_points(points: np.ndarray, args: argparse.Namespace, progress: Bars):
     """Run iMG on ``points`` (N, 3) with the CLI's options; returns the Generation."""
     import img_core
     from img_core.config import scaled_epochs
-    from img_core.holes import HoleConfig
+    from img_core.geometry.holes import HoleConfig
 
     config = dataclasses.replace(img_core.ImgConfig(), precision=args.precision,
                                  holes=HoleConfig(enabled=args.fill_holes))
@@ -46,7 +46,7 @@ def mesh_points(points: np.ndarray, args: argparse.Namespace, progress: Bars):
 
 def mesh_report(generation, points: np.ndarray) -> dict[str, object]:
     """Report fields every mode shares: sizes, per-stage seconds/loss/quality."""
-    from img_core import metrics
+    from img_core.geometry import metrics
 
     faces = generation.faces
     stages = []
@@ -140,7 +140,7 @@ def truth_in_output_frame(path: str, cloud, truth) -> tuple[np.ndarray, np.ndarr
 
 
 def replay_report(cloud, described, generation, args, truth) -> dict[str, object]:
-    from img_core import metrics
+    from img_core.geometry import metrics
 
     report: dict[str, object] = {
         "mode": "replay" if args.replay else "live",

@@ -9,7 +9,7 @@ from collections.abc import Sequence
 
 from capture.errors import CaptureError
 from img_core.errors import ImgError
-from img_core.runtime import retain_freed_memory
+from img_core.training.runtime import retain_freed_memory
 
 log = logging.getLogger("img_capture")
 

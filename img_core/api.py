@@ -10,17 +10,17 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from img_core.coarse_map import coarse_mapping
 from img_core.config import STAGES, ImgConfig
 from img_core.errors import InputError
-from img_core.fine.blocks import point_spacing
-from img_core.fine.safeguard import untangle
-from img_core.global_map import global_mapping
-from img_core.holes import fill_holes
-from img_core.metrics import self_intersections
-from img_core.mlp import Progress
-from img_core.normalize import Normalization, check_points, fit_normalization
+from img_core.geometry.cloud import point_spacing
+from img_core.geometry.holes import fill_holes
+from img_core.geometry.intersections import self_intersections
+from img_core.geometry.normalize import Normalization, check_points, fit_normalization
 from img_core.reference import ReferenceMesh, icosphere_reference
+from img_core.steps.coarse_map import coarse_mapping
+from img_core.steps.fine.safeguard import untangle
+from img_core.steps.global_map import global_mapping
+from img_core.training.mlp import Progress
 
 log = logging.getLogger(__name__)
 
@@ -142,7 +142,7 @@ def hold_back_fill(
     unfilled: np.ndarray, filled: np.ndarray, faces: np.ndarray
 ) -> tuple[np.ndarray, int, int]:
     """``filled`` (V, 3) with the fill's moves shrunk around every self-intersection that
-    ``unfilled`` lacks (:func:`img_core.fine.safeguard.untangle`). Returns the mesh, the
+    ``unfilled`` lacks (:func:`img_core.steps.fine.safeguard.untangle`). Returns the mesh, the
     vertices still moved and its self-intersection count, at most ``unfilled``'s."""
     guarded, held = untangle(unfilled, filled, faces)
     kept = int((np.abs(guarded - unfilled).max(axis=1) > 0).sum())
@@ -227,7 +227,7 @@ def generate(
             )
         )
     if "fine" in names:
-        from img_core.fine.stage import fine_mapping
+        from img_core.steps.fine.stage import fine_mapping
 
         t0 = time.perf_counter()
         f = fine_mapping(p, ref, current, cfg.fine, cfg.sinkhorn, gen, dev, progress, low,

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, fields, replace
 
-from img_core.coarse_map import CoarseConfig
 from img_core.errors import InputError
-from img_core.fine.config import FineConfig
-from img_core.global_map import GlobalConfig
-from img_core.holes import HoleConfig
+from img_core.geometry.holes import HoleConfig
 from img_core.reference import TAU_A
-from img_core.sinkhorn import SinkhornConfig
+from img_core.steps.coarse_map import CoarseConfig
+from img_core.steps.fine.config import FineConfig
+from img_core.steps.global_map import GlobalConfig
+from img_core.transport.sinkhorn import SinkhornConfig
 
 STAGES = ("global", "coarse", "fine")
 """The iMG steps, in the order they run."""
@@ -29,7 +29,8 @@ class ImgConfig:
     sinkhorn: SinkhornConfig = field(default_factory=SinkhornConfig)
     """Correspondence solver shared by all steps."""
     holes: HoleConfig = field(default_factory=HoleConfig)
-    """Fill of the vertices that no point supports, after every step (:mod:`img_core.holes`)."""
+    """Fill of the vertices that no point supports, after every step
+    (:mod:`img_core.geometry.holes`)."""
     tau_a: float = TAU_A
     """Angular radius (rad) of the 32 coarse local meshes."""
     precision: str = "auto"

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from img_core.errors import InputError
+from img_core.geometry.mesh_ops import mesh_edges
 
 TAU_A = 0.55
 """Angular radius (rad) of the coarse local meshes around each anchor (the paper's tau_a)."""
@@ -198,17 +199,6 @@ def mesh_reference(vertices: np.ndarray, faces: np.ndarray, tau_a: float = TAU_A
     v = v / r.max()
     d = v / r[:, None] * r.max()
     return ReferenceMesh(vertices=v, faces=f, directions=d, coarse=coarse_local_meshes(d, tau_a))
-
-
-def mesh_edges(faces: np.ndarray) -> np.ndarray:
-    """Unique undirected edges (E, 2) of triangles ``faces: (F, 3)``."""
-    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    if e.size == 0:
-        return e.astype(np.int64)
-    # One int64 key per edge: 1-D unique is ~20x faster than unique(axis=0), same order.
-    n = np.int64(e.max()) + 1
-    key = np.unique(e[:, 0].astype(np.int64) * n + e[:, 1])
-    return np.stack([key // n, key % n], axis=1)
 
 
 def _edge_count(faces: np.ndarray) -> int:

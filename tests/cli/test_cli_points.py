@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from capture.cli import main
+from img_core.geometry.intersections import self_intersections
+from img_core.geometry.metrics import point_to_mesh
 from img_core.io import read_mesh, write_points_ply
-from img_core.metrics import point_to_mesh, self_intersections
 from img_core.reference import icosphere_reference
 
 

@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from img_core import bench_data as bd
+from img_core.bench import data as bd
 from img_core.config import ImgConfig, scaled_epochs
 from img_core.errors import InputError
-from img_core.metrics import point_to_mesh
+from img_core.geometry.metrics import point_to_mesh
 
 DATA = bd.default_data_dir()
 needs_data = pytest.mark.skipif(not bd.has_paper_data(DATA), reason=f"no benchmark data in {DATA}")

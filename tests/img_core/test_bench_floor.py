@@ -1,12 +1,12 @@
-"""Accuracy floors of the benchmark (img_core.bench_floor): known answers on built-in shapes."""
+"""Accuracy floors of the benchmark (img_core.bench.floor): known answers on built-in shapes."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from img_core import bench_data as bd
-from img_core import bench_floor
-from img_core.bench import main
+from img_core.bench import data as bd
+from img_core.bench import floor as bench_floor
+from img_core.bench.run import main
 from img_core.reference import geodesic_icosphere
 
 

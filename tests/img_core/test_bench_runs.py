@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from img_core import bench
+from img_core.bench import run as bench
 from img_core.config import ImgConfig
 from img_core.errors import InputError
 

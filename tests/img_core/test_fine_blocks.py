@@ -6,14 +6,7 @@ import numpy as np
 import pytest
 
 from img_core.errors import InputError
-from img_core.fine.blocks import (
-    default_tau_e,
-    divide_into_blocks,
-    estimate_noise,
-    point_spacing,
-)
-from img_core.fine.config import FineConfig
-from img_core.fine.surface import (
+from img_core.geometry.surface_fits import (
     fit_surface,
     fitting_error,
     n_coefficients,
@@ -23,6 +16,13 @@ from img_core.fine.surface import (
     significant_share,
     surface_noise,
 )
+from img_core.steps.fine.blocks import (
+    default_tau_e,
+    divide_into_blocks,
+    estimate_noise,
+    point_spacing,
+)
+from img_core.steps.fine.config import FineConfig
 
 
 def _plane(n: int, rng: np.random.Generator, tilt: bool) -> np.ndarray:

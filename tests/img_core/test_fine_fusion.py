@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from img_core.errors import InputError
-from img_core.fine.fusion import WEIGHT_FLOOR, fuse_top_k, top_k_rows
+from img_core.steps.fine.fusion import WEIGHT_FLOOR, fuse_top_k, top_k_rows
 
 
 def _naive(target, weight, values, n, k):

@@ -9,16 +9,16 @@ import pytest
 from scipy.spatial import cKDTree
 
 from img_core.errors import InputError
-from img_core.fine.blocks import divide_into_blocks
-from img_core.fine.config import FineConfig
-from img_core.fine.local_meshes import (
+from img_core.reference import geodesic_icosphere
+from img_core.steps.fine.blocks import divide_into_blocks
+from img_core.steps.fine.config import FineConfig
+from img_core.steps.fine.local_meshes import (
     Ellipses,
     build_local_meshes,
     enclosing_ellipses,
     local_faces,
     tangent_basis,
 )
-from img_core.reference import geodesic_icosphere
 
 AXES = np.array([1.0, 0.7, 0.5])
 

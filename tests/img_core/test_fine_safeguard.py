@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 
 from img_core.errors import InputError
-from img_core.fine.safeguard import intersecting_pairs, limit_strain, untangle
-from img_core.metrics import self_intersections
-from img_core.reference import geodesic_icosphere, mesh_edges
+from img_core.geometry.intersections import self_intersections
+from img_core.geometry.mesh_ops import mesh_edges
+from img_core.reference import geodesic_icosphere
+from img_core.steps.fine.safeguard import intersecting_pairs, limit_strain, untangle
 
 
 def test_coherent_displacements_pass_unchanged():
@@ -61,7 +62,7 @@ def test_bad_strain_inputs_raise():
 def test_candidate_pairs_of_changed_faces_match_brute_force_with_stretched_triangles():
     """The local broad phase of untangling finds every box-overlapping, non-adjacent pair of the
     queried faces, also those with a few huge triangles (one stretched vertex)."""
-    from img_core.fine.safeguard import _pairs_of
+    from img_core.steps.fine.safeguard import _pairs_of
 
     rng = np.random.default_rng(3)
     v, f = geodesic_icosphere(10)

@@ -1,4 +1,4 @@
-"""The final projection's quadric size chosen for sparse noise (img_core.fine.scales)."""
+"""The final projection's quadric size chosen for sparse noise (img_core.steps.fine.scales)."""
 
 from __future__ import annotations
 
@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from img_core.errors import InputError
-from img_core.fine.blocks import point_spacing
-from img_core.fine.scales import choose_scales
-from img_core.fine.surface import fit_local_quadrics, project_to_local_quadrics
+from img_core.geometry.cloud import point_spacing
+from img_core.geometry.surface_fits import fit_local_quadrics, project_to_local_quadrics
+from img_core.steps.fine.scales import choose_scales
 
 NARROW = (12, 0.7)
 WIDER = ((20, 1.05), (30, 1.4))

@@ -10,8 +10,13 @@ import pytest
 import torch
 
 from img_core.errors import InputError
-from img_core.fine.config import FineConfig
-from img_core.fine.stage import (
+from img_core.geometry.inliers import drop_outliers
+from img_core.geometry.intersections import self_intersections
+from img_core.geometry.metrics import pm_distance, pm_distance_to_points
+from img_core.geometry.sampling import fibonacci_sphere
+from img_core.reference import geodesic_icosphere, icosphere_reference
+from img_core.steps.fine.config import FineConfig
+from img_core.steps.fine.stage import (
     _chunks,
     _improves,
     _Local,
@@ -19,10 +24,6 @@ from img_core.fine.stage import (
     fine_mapping,
     hole_interior,
 )
-from img_core.inliers import drop_outliers
-from img_core.metrics import pm_distance, pm_distance_to_points, self_intersections
-from img_core.reference import geodesic_icosphere, icosphere_reference
-from img_core.sampling import fibonacci_sphere
 
 
 @pytest.fixture(scope="module")
@@ -312,7 +313,7 @@ def test_bad_inputs_raise(case):
 def test_generate_with_fine_keeps_isomorphism_and_does_not_lose_accuracy(ellipsoid):
     from img_core.api import generate
     from img_core.config import ImgConfig, scaled_epochs
-    from img_core.metrics import is_isomorphic
+    from img_core.geometry.metrics import is_isomorphic
 
     rng = np.random.default_rng(3)
     d = rng.normal(size=(700, 3))

@@ -8,9 +8,12 @@ import numpy as np
 import pytest
 import torch
 
-from img_core.coarse_map import CoarseConfig, coarse_mapping, split_cloud
 from img_core.errors import InputError
-from img_core.global_map import (
+from img_core.geometry.mesh_ops import vertex_normals
+from img_core.geometry.metrics import point_to_mesh
+from img_core.reference import icosphere_reference
+from img_core.steps.coarse_map import CoarseConfig, coarse_mapping, split_cloud
+from img_core.steps.global_map import (
     GlobalConfig,
     _fit_ellipsoid,
     _map_vertices,
@@ -19,11 +22,8 @@ from img_core.global_map import (
     principal_ellipsoid,
     random_rotation,
 )
-from img_core.mesh_ops import vertex_normals
-from img_core.metrics import point_to_mesh
-from img_core.mlp import BatchedMLP
-from img_core.reference import icosphere_reference
-from img_core.sinkhorn import SinkhornConfig, match
+from img_core.training.mlp import BatchedMLP
+from img_core.transport.sinkhorn import SinkhornConfig, match
 
 AXES = np.array([0.9, 0.6, 0.45])
 CPU = torch.device("cpu")
@@ -101,7 +101,7 @@ def test_global_mapping_fits_the_cloud_and_repeats_with_the_seed(small):
 
 def test_early_steps_match_fewer_samples_and_bad_shares_are_refused(small, monkeypatch):
     ref, points, _ = small
-    import img_core.global_map as gm
+    import img_core.steps.global_map as gm
 
     sizes = []
 

@@ -9,9 +9,10 @@ import pytest
 
 from img_core.api import hold_back_fill, keep_final_fill
 from img_core.errors import InputError
-from img_core.fine.blocks import point_spacing
-from img_core.holes import HoleConfig, fill_holes, flatness, harmonic_fill
-from img_core.metrics import point_to_mesh, self_intersections
+from img_core.geometry.cloud import point_spacing
+from img_core.geometry.holes import HoleConfig, fill_holes, flatness, harmonic_fill
+from img_core.geometry.intersections import self_intersections
+from img_core.geometry.metrics import point_to_mesh
 from img_core.reference import geodesic_icosphere
 
 HOLE = 0.7  # the bottom face has no points where |x|, |y| < HOLE (a turntable's contact patch)

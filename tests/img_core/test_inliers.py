@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from img_core.inliers import (
+from img_core.geometry.inliers import (
     clean_share,
     isolated_outliers,
     isolated_rounds,
@@ -15,7 +15,7 @@ from img_core.inliers import (
     signed_offsets,
     within,
 )
-from img_core.metrics import point_to_mesh
+from img_core.geometry.metrics import point_to_mesh
 from img_core.reference import icosphere_reference
 
 

@@ -7,14 +7,14 @@ import pytest
 import trimesh
 
 from img_core.errors import InputError
-from img_core.metrics import (
+from img_core.geometry.intersections import self_intersections
+from img_core.geometry.metrics import (
     PMDistance,
     chamfer,
     is_isomorphic,
     pm_distance,
     pm_distance_to_points,
     point_to_mesh,
-    self_intersections,
 )
 
 
@@ -129,7 +129,7 @@ def test_invalid_inputs_raise(call, message: str) -> None:
 
 
 def test_box_overlaps_match_brute_force_with_a_few_huge_boxes():
-    from img_core.metrics import overlapping_boxes
+    from img_core.geometry.intersections import overlapping_boxes
 
     rng = np.random.default_rng(5)
     lo = rng.uniform(0, 10, (600, 3))
@@ -146,7 +146,7 @@ def test_box_overlaps_match_brute_force_with_a_few_huge_boxes():
 
 def test_box_overlaps_of_a_mesh_with_triangles_of_many_sizes_match_brute_force():
     """Sizes spread over several 2x levels, degenerate boxes (points) and shared corners."""
-    from img_core.metrics import overlapping_boxes
+    from img_core.geometry.intersections import overlapping_boxes
 
     rng = np.random.default_rng(8)
     lo = rng.uniform(0, 4, (700, 3))

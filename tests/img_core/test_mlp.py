@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from img_core.mlp import BatchedMLP, FixedTargets, pad_sets, per_model_loss, train_fixed
+from img_core.training.mlp import BatchedMLP, FixedTargets, pad_sets, per_model_loss, train_fixed
 
 
 def test_batched_forward_matches_separate_modules() -> None:
@@ -88,7 +88,7 @@ def test_bfloat16_hidden_layers_train_as_well_as_float32() -> None:
 
 
 def test_padded_output_layer_has_the_narrow_layers_values_and_gradients() -> None:
-    from img_core.mlp import _narrow_layer
+    from img_core.training.mlp import _narrow_layer
 
     gen = torch.Generator().manual_seed(5)
     x = torch.randn(2, 50, 64, generator=gen)

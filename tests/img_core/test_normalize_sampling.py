@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from img_core.errors import InputError
-from img_core.normalize import check_points, fit_normalization
+from img_core.geometry.normalize import check_points, fit_normalization
+from img_core.geometry.sampling import fibonacci_sphere, lloyd_samples
 from img_core.reference import geodesic_icosphere
-from img_core.sampling import fibonacci_sphere, lloyd_samples
 
 
 def test_normalisation_round_trip_and_encloses() -> None:

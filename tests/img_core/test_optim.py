@@ -8,8 +8,8 @@ import sys
 
 import torch
 
-from img_core.mlp import BatchedMLP
-from img_core.optim import Adam, CosineDecay, adam
+from img_core.training.mlp import BatchedMLP
+from img_core.training.optim import Adam, CosineDecay, adam
 
 
 def _train(make_opt, make_sched, steps: int = 30) -> tuple[list[torch.Tensor], list[float]]:
@@ -65,7 +65,7 @@ def test_training_does_not_import_the_compiler():
     """torch.optim's first use imports torch._dynamo (about 2 s); the stages never do."""
     code = (
         "import sys, torch\n"
-        "from img_core.mlp import BatchedMLP, FixedTargets, train_fixed\n"
+        "from img_core.training.mlp import BatchedMLP, FixedTargets, train_fixed\n"
         "m = BatchedMLP(2, widths=(3, 8, 3))\n"
         "x = torch.randn(2, 10, 3)\n"
         "train_fixed(m, FixedTargets(x, x, torch.full((2, 10), 0.1)), 3, 1e-3, lr_final=1e-4)\n"

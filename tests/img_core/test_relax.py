@@ -7,12 +7,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from img_core.coarse_map import CoarseConfig, pass_epochs, relax_iterations
 from img_core.errors import InputError
-from img_core.mesh_ops import Surface, vertex_normals
-from img_core.metrics import self_intersections
+from img_core.geometry.intersections import self_intersections
+from img_core.geometry.mesh_ops import Surface, vertex_normals
+from img_core.geometry.relax import relax_tangential
 from img_core.reference import geodesic_icosphere
-from img_core.relax import relax_tangential
+from img_core.steps.coarse_map import CoarseConfig, pass_epochs, relax_iterations
 
 
 def scattered(v: np.ndarray, f: np.ndarray, amount: float, seed: int = 0) -> np.ndarray:

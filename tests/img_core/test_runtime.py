@@ -6,11 +6,11 @@ import sys
 
 import pytest
 
-from img_core.runtime import _libc
+from img_core.training.runtime import _libc
 
 PROBE = r"""
 import ctypes, json, sys
-from img_core.runtime import _libc, retain_freed_memory
+from img_core.training.runtime import _libc, retain_freed_memory
 
 class Info(ctypes.Structure):
     _fields_ = [(n, ctypes.c_size_t) for n in (

@@ -11,7 +11,7 @@ from scipy.optimize import linear_sum_assignment
 from scipy.spatial.distance import cdist
 
 from img_core.errors import InputError
-from img_core.sinkhorn import (
+from img_core.transport.sinkhorn import (
     Match,
     SinkhornConfig,
     SinkhornState,

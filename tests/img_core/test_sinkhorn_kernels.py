@@ -9,9 +9,11 @@ import pytest
 import torch
 from scipy.spatial import cKDTree
 
-from img_core import sinkhorn as sk
-from img_core import sinkhorn_kernels as kernels
 from img_core.errors import InputError
+from img_core.transport import kernels
+from img_core.transport import multiscale as ms
+from img_core.transport import sinkhorn as sk
+from img_core.transport.assignment import sparse_assign
 
 COMPILED = sk.SinkhornConfig()
 TORCH = dataclasses.replace(COMPILED, kernels="torch")
@@ -23,14 +25,14 @@ def _surface(n: int, seed: int, squash=(1.3, 1.0, 0.8)) -> torch.Tensor:
     return (p / p.norm(dim=1, keepdim=True) * torch.tensor(squash)).float()
 
 
-def _problem(n: int = 900, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, sk._Edges]:
+def _problem(n: int = 900, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, ms.Edges]:
     """Two normalised surfaces and the support the multiscale solve would search."""
     x = _surface(n, seed) * 0.6
     gen = torch.Generator().manual_seed(seed + 1)  # a jittered, shuffled copy of x
     y = (x + 0.01 * torch.randn(n, 3, generator=gen))[torch.randperm(n, generator=gen)]
-    rows = sk._knn(y, [x, x], [12, 2])
-    cols = sk._knn(x, [y], [12])
-    return x, y, sk._support(x, y, rows, cols, COMPILED)
+    rows = ms.knn(y, [x, x], [12, 2])
+    cols = ms.knn(x, [y], [12])
+    return x, y, ms.sparse_support(x, y, rows, cols, COMPILED)
 
 
 @pytest.mark.parametrize("k", [1, 5, 12])
@@ -65,10 +67,10 @@ def test_grid_neighbours_of_a_tiny_or_flat_set() -> None:
 
 def test_support_is_the_torch_support() -> None:
     x, y, _ = _problem()
-    rows = sk._knn(y, [x, x], [12, 2])
-    cols = sk._knn(x, [y], [12])
-    compiled = sk._support(x, y, rows, cols, COMPILED)
-    reference = sk._support(x, y, rows, cols, TORCH)
+    rows = ms.knn(y, [x, x], [12, 2])
+    cols = ms.knn(x, [y], [12])
+    compiled = ms.sparse_support(x, y, rows, cols, COMPILED)
+    reference = ms.sparse_support(x, y, rows, cols, TORCH)
     for field in dataclasses.fields(reference):
         name = field.name
         assert torch.equal(getattr(compiled, name), getattr(reference, name)), name
@@ -79,10 +81,10 @@ def test_sparse_solve_matches_the_torch_solve(omega: float) -> None:
     x, y, edges = _problem()
     n, m = len(x), len(y)
     a, b, g = torch.ones(n), torch.full((m,), n / m), torch.zeros(m)
-    epsilons = sk._schedule(0.02, 1e-3, 0.5)
+    epsilons = ms.schedule(0.02, 1e-3, 0.5)
     config = dataclasses.replace(COMPILED, over_relaxation=omega, iterations=400)
-    f1, g1, it1 = sk._sparse_solve(edges, a, b, g, epsilons, config)
-    f2, g2, it2 = sk._sparse_solve(edges, a, b, g, epsilons, dataclasses.replace(config,
+    f1, g1, it1 = ms.sparse_solve(edges, a, b, g, epsilons, config)
+    f2, g2, it2 = ms.sparse_solve(edges, a, b, g, epsilons, dataclasses.replace(config,
                                                                                   kernels="torch"))
     assert it1 == it2 < 400 + 2 * len(epsilons)  # stopped by the tolerance
     np.testing.assert_allclose(f1.numpy(), f2.numpy(), atol=1e-6)
@@ -139,9 +141,9 @@ def test_dense_coarse_solve_matches_the_torch_solve(cells: tuple[int, int]) -> N
     ax = torch.randint(1, 12, (cells[0],), generator=gen).float()
     by = torch.randint(1, 12, (cells[1],), generator=gen).float()
     by = by * ax.sum() / by.sum()
-    epsilons = sk._schedule(COMPILED.epsilon_start, COMPILED.coarse_epsilon, COMPILED.scaling)
-    g1, it1, to1, from1 = sk._coarse_solve(xc, yc, ax, by, epsilons, COMPILED)
-    g2, it2, to2, from2 = sk._coarse_solve(xc, yc, ax, by, epsilons, TORCH)
+    epsilons = ms.schedule(COMPILED.epsilon_start, COMPILED.coarse_epsilon, COMPILED.scaling)
+    g1, it1, to1, from1 = ms.coarse_solve(xc, yc, ax, by, epsilons, COMPILED)
+    g2, it2, to2, from2 = ms.coarse_solve(xc, yc, ax, by, epsilons, TORCH)
     assert it1 == it2
     np.testing.assert_allclose(g1.numpy(), g2.numpy(), atol=1e-6)
     np.testing.assert_allclose(to1.numpy(), to2.numpy(), atol=2e-6)
@@ -155,8 +157,8 @@ def test_compiled_cells_are_the_torch_cells() -> None:
     x = _surface(2500, 7) * 0.9
     for cell in (0.15, 0.05):
         config = dataclasses.replace(COMPILED, coarse_cell=cell)
-        compiled = sk._cells(x, config)
-        reference = sk._cells(x, dataclasses.replace(config, kernels="torch"))
+        compiled = ms.cell_centroids(x, config)
+        reference = ms.cell_centroids(x, dataclasses.replace(config, kernels="torch"))
         assert torch.equal(compiled[2], reference[2]) and torch.equal(compiled[1], reference[1])
         np.testing.assert_allclose(compiled[0].numpy(), reference[0].numpy(), atol=1e-6)
 
@@ -168,14 +170,14 @@ def test_threaded_kernels_give_the_serial_results_bit_for_bit() -> None:
     pts, queries = y.numpy(), x.numpy()
     n, m = len(x), len(y)
     args = (edges, torch.ones(n), torch.full((m,), n / m), torch.zeros(m),
-            sk._schedule(0.02, 1e-3, 0.5), COMPILED)
+            ms.schedule(0.02, 1e-3, 0.5), COMPILED)
     results, before = [], torch.get_num_threads()
     try:
         for threads in (1, 2):  # the wrappers run the kernels on torch's thread count
             torch.set_num_threads(threads)
             kernels.use_threads(threads)
             results.append((kernels.knn(pts, *kernels.grid(pts), queries, 12),
-                            *sk._sparse_solve(*args)[:2]))
+                            *ms.sparse_solve(*args)[:2]))
     finally:
         torch.set_num_threads(before)
         kernels.use_threads(before)
@@ -187,10 +189,10 @@ def test_threaded_kernels_give_the_serial_results_bit_for_bit() -> None:
 def test_assignment_is_the_torch_assignment() -> None:
     x, y, edges = _problem()
     n, m = len(x), len(y)
-    f, g, _ = sk._sparse_solve(edges, torch.ones(n), torch.full((m,), n / m), torch.zeros(m),
-                               sk._schedule(0.02, 1e-3, 0.5), TORCH)
-    compiled = sk._sparse_assign(edges, x, y, f, g, COMPILED)
-    reference = sk._sparse_assign(edges, x, y, f, g, TORCH)
+    f, g, _ = ms.sparse_solve(edges, torch.ones(n), torch.full((m,), n / m), torch.zeros(m),
+                               ms.schedule(0.02, 1e-3, 0.5), TORCH)
+    compiled = sparse_assign(edges, x, y, f, g, COMPILED)
+    reference = sparse_assign(edges, x, y, f, g, TORCH)
     assert torch.equal(compiled, reference)
     assert torch.equal(torch.sort(compiled).values, torch.arange(n))
     # Potentials that make every source want target 0 leave most without a free candidate on
@@ -198,12 +200,12 @@ def test_assignment_is_the_torch_assignment() -> None:
     skew = g.clone()
     skew[0] += 50.0
     skew[edges.col[edges.row == 0]] += 10.0
-    compiled = sk._sparse_assign(edges, x, y, f, skew, COMPILED)
-    assert torch.equal(compiled, sk._sparse_assign(edges, x, y, f, skew, TORCH))
+    compiled = sparse_assign(edges, x, y, f, skew, COMPILED)
+    assert torch.equal(compiled, sparse_assign(edges, x, y, f, skew, TORCH))
     assert torch.equal(torch.sort(compiled).values, torch.arange(n))
-    many_to_one = sk._sparse_assign(edges, x, y, f, g, dataclasses.replace(COMPILED,
+    many_to_one = sparse_assign(edges, x, y, f, g, dataclasses.replace(COMPILED,
                                                                             one_to_one=False))
-    assert torch.equal(many_to_one, sk._sparse_assign(
+    assert torch.equal(many_to_one, sparse_assign(
         edges, x, y, f, g, dataclasses.replace(TORCH, one_to_one=False)))
 
 

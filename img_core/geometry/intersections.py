@@ -1,122 +1,18 @@
-"""Evaluation metrics of an isomorphic mesh: PM distance (paper eq. PM), Chamfer distance,
-isomorphism and self-intersection counts. Not used in training (Open3D is allowed here)."""
+"""Self-intersections of a triangle mesh: overlapping bounding boxes (broad phase), then
+segment-triangle crossings (narrow phase). Used by the fine step's safeguard and the reports."""
 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from img_core.errors import InputError
-from img_core.mesh_ops import Surface
+from img_core.geometry.mesh_ops import as_faces, as_points
 
 log = logging.getLogger(__name__)
 
 _PAIR_CHUNK = 200_000  # triangle pairs per vectorised narrow-phase batch
-
-
-@dataclass(frozen=True)
-class PMDistance:
-    """Point-mesh distance between a mesh R and its ground truth G (paper eq. PM)."""
-
-    mesh_to_truth: float
-    """Mean distance of R's vertices to G's surface."""
-    truth_to_mesh: float
-    """Mean distance of G's vertices to R's surface."""
-    value: float
-    """Half the sum of the two means: the PM distance."""
-
-
-def _check_points(name: str, points: np.ndarray) -> np.ndarray:
-    points = np.asarray(points)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise InputError(f"{name} must have shape (N, 3), got {points.shape}")
-    if points.shape[0] == 0:
-        raise InputError(f"{name} is empty")
-    if not np.isfinite(points).all():
-        raise InputError(f"{name} contains NaN or infinite coordinates")
-    return points.astype(np.float64)
-
-
-def _check_faces(name: str, faces: np.ndarray, n_vertices: int) -> np.ndarray:
-    faces = np.asarray(faces)
-    if faces.ndim != 2 or faces.shape[1] != 3 or faces.shape[0] == 0:
-        raise InputError(f"{name} must have shape (F, 3) with F > 0, got {faces.shape}")
-    if not np.issubdtype(faces.dtype, np.integer):
-        raise InputError(f"{name} must hold integer vertex indices, got {faces.dtype}")
-    if faces.min() < 0 or faces.max() >= n_vertices:
-        raise InputError(f"{name} indexes vertices outside 0..{n_vertices - 1}")
-    return faces.astype(np.int64)
-
-
-def point_to_mesh(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Exact distance of each point to the nearest triangle of a mesh.
-
-    Args:
-        points: (N, 3) query points. vertices: (V, 3), faces: (F, 3) int the mesh.
-
-    Returns:
-        (N,) float64 distances. Open3D computes in float32, so both are first centred on the
-        mesh's bounding-box centre (keeps float32 precision for meshes far from the origin).
-    """
-    points = _check_points("points", points)
-    vertices = _check_points("vertices", vertices)
-    faces = _check_faces("faces", faces, vertices.shape[0])
-    return Surface(vertices, faces).distance(points)
-
-
-def pm_distance(
-    vertices: np.ndarray, faces: np.ndarray, truth_vertices: np.ndarray, truth_faces: np.ndarray
-) -> PMDistance:
-    """PM distance between a mesh (vertices (V, 3), faces (F, 3)) and the ground-truth mesh."""
-    to_truth = float(point_to_mesh(vertices, truth_vertices, truth_faces).mean())
-    to_mesh = float(point_to_mesh(truth_vertices, vertices, faces).mean())
-    return PMDistance(mesh_to_truth=to_truth, truth_to_mesh=to_mesh,
-                      value=0.5 * (to_truth + to_mesh))
-
-
-def pm_distance_to_points(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> float:
-    """One-sided PM distance: mean distance of the (N, 3) input points to the mesh surface."""
-    return float(point_to_mesh(points, vertices, faces).mean())
-
-
-def chamfer(a: np.ndarray, b: np.ndarray) -> float:
-    """Symmetric Chamfer distance: the mean of the two nearest-neighbour mean distances.
-
-    Args:
-        a: (N, 3), b: (M, 3) point sets.
-    """
-    a = _check_points("a", a)
-    b = _check_points("b", b)
-    a_to_b, _ = cKDTree(b).query(a)
-    b_to_a, _ = cKDTree(a).query(b)
-    return 0.5 * (float(a_to_b.mean()) + float(b_to_a.mean()))
-
-
-def _canonical_faces(faces: np.ndarray) -> np.ndarray:
-    """Faces rotated (orientation kept) to start at their smallest index, then sorted."""
-    start = faces.argmin(1)
-    rolled = np.stack([faces[np.arange(len(faces)), (start + k) % 3] for k in range(3)], 1)
-    return rolled[np.lexsort(rolled.T[::-1])]
-
-
-def is_isomorphic(
-    faces: np.ndarray, reference_faces: np.ndarray, n_vertices: int, n_reference_vertices: int
-) -> bool:
-    """True when a mesh has the reference mesh's vertex count and exactly its triangles.
-
-    Vertex i of one mesh corresponds to vertex i of the other (iMG keeps the indices), so
-    this compares the face sets, each face up to a rotation that keeps its orientation.
-    """
-    if n_vertices != n_reference_vertices:
-        return False
-    faces = _check_faces("faces", faces, n_vertices)
-    reference_faces = _check_faces("reference_faces", reference_faces, n_reference_vertices)
-    if faces.shape != reference_faces.shape:
-        return False
-    return bool(np.array_equal(_canonical_faces(faces), _canonical_faces(reference_faces)))
 
 
 def _size_levels(radius: np.ndarray) -> np.ndarray:
@@ -225,8 +121,8 @@ def self_intersections(vertices: np.ndarray, faces: np.ndarray) -> int:
     Args:
         vertices: (V, 3), faces: (F, 3) int.
     """
-    vertices = _check_points("vertices", vertices)
-    faces = _check_faces("faces", faces, vertices.shape[0])
+    vertices = as_points("vertices", vertices)
+    faces = as_faces("faces", faces, vertices.shape[0])
     tri = vertices[faces]
     pairs = _candidate_pairs(tri)
     fi, fj = faces[pairs[:, 0]], faces[pairs[:, 1]]

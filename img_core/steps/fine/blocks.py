@@ -16,8 +16,9 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from img_core.errors import InputError
-from img_core.fine.config import FineConfig
-from img_core.fine.surface import fitting_error
+from img_core.geometry.cloud import point_spacing
+from img_core.geometry.surface_fits import fitting_error
+from img_core.steps.fine.config import FineConfig
 
 
 @dataclass(frozen=True)
@@ -51,12 +52,6 @@ class Blocks:
     def members(self, k: int) -> np.ndarray:
         """Indices of the points inside enlarged block ``k``: (n_k,) int64."""
         return self.member_idx[self.member_ptr[k]:self.member_ptr[k + 1]]
-
-
-def point_spacing(points: np.ndarray) -> float:
-    """Median distance of a point of ``points: (N, 3)`` to its nearest neighbour."""
-    d, _ = cKDTree(points).query(points, k=2)
-    return float(np.median(d[:, 1]))
 
 
 def local_planes(points: np.ndarray, k: int = 16) -> tuple[np.ndarray, np.ndarray]:

@@ -10,12 +10,12 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from img_core.errors import InputError
-from img_core.mesh_ops import vertex_normals
-from img_core.mlp import BatchedMLP, FixedTargets, Progress, train_fixed
-from img_core.optim import CosineDecay, adam
+from img_core.geometry.mesh_ops import vertex_normals
+from img_core.geometry.sampling import fibonacci_sphere
 from img_core.reference import ReferenceMesh
-from img_core.sampling import fibonacci_sphere
-from img_core.sinkhorn import SinkhornConfig, SinkhornState, match
+from img_core.training.mlp import BatchedMLP, FixedTargets, Progress, train_fixed
+from img_core.training.optim import CosineDecay, adam
+from img_core.transport.sinkhorn import SinkhornConfig, SinkhornState, match
 
 log = logging.getLogger(__name__)
 

@@ -1,7 +1,7 @@
 """Compiled CPU kernels of the multiscale Sinkhorn match: cells, coarse solve, neighbours,
 support, sparse iterations, assignment.
 
-``img_core.sinkhorn`` runs a large problem (global mapping's 2,500 x 2,500 at every step) on a
+``transport.sinkhorn`` runs a large problem (global mapping's 2,500 x 2,500 at every step) on a
 sparse support of ~35k pairs. In torch each of the solve's ~25 iterations and the assignment's
 rounds are a dozen small tensor operations, and their dispatch dominated: on the 2-core AMD
 CPU a cold match took 48-52 ms (k-NN by scipy 14, support 6, sparse iterations 14, one-to-one

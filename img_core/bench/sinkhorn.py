@@ -1,6 +1,6 @@
-"""Benchmark of img_core.sinkhorn: speed and cost against the exact assignment.
+"""Benchmark of img_core.transport.sinkhorn: speed and cost against the exact assignment.
 
-Run ``python -m img_core.bench_sinkhorn [--threads N]``; prints a table. The exact reference
+Run ``python -m img_core.bench.sinkhorn [--threads N]``; prints a table. The exact reference
 is scipy's linear_sum_assignment on Euclidean distances (seconds per 2,500-point problem).
 """
 
@@ -18,7 +18,7 @@ import torch
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial.distance import cdist
 
-from img_core.sinkhorn import SinkhornConfig, match, match_batched, plan_cost
+from img_core.transport.sinkhorn import SinkhornConfig, match, match_batched, plan_cost
 
 BUNNY = "meshes/bunny.off"
 """The Stanford bunny, under the benchmark data folder (``bench_data.default_data_dir``)."""
@@ -53,7 +53,7 @@ def _unit(points: torch.Tensor) -> torch.Tensor:
 
 
 def _bunny(n: int, gen: torch.Generator) -> torch.Tensor | None:
-    from img_core.bench_data import default_data_dir
+    from img_core.bench.data import default_data_dir
 
     path = default_data_dir() / BUNNY
     if not path.is_file():
@@ -134,7 +134,7 @@ def run(n: int = 2500, repeat: int = 5, config: SinkhornConfig | None = None) ->
             f"torch {torch.__version__} with {torch.get_num_threads()} threads, "
             f"load average {os.getloadavg()[0]:.1f}")
     lines = [
-        f"img_core.sinkhorn benchmark ({note})",
+        f"img_core.transport.sinkhorn benchmark ({note})",
         "ratios = mean pair distance / exact Euclidean assignment (scipy); plan = soft plan, "
         "argmax = row argmax, hard = one-to-one; warm = after a 0.002 perturbation; "
         "times are wall/CPU ms (medians); dense = the dense solver on the same pair",

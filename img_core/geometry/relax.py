@@ -34,7 +34,7 @@ from __future__ import annotations
 import numpy as np
 
 from img_core.errors import InputError
-from img_core.mesh_ops import Surface, graph_laplacian, vertex_normals
+from img_core.geometry.mesh_ops import Surface, graph_laplacian, vertex_normals
 
 
 def relax_tangential(

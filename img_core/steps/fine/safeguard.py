@@ -11,8 +11,8 @@ from __future__ import annotations
 import numpy as np
 
 from img_core.errors import InputError
-from img_core.metrics import overlapping_boxes, triangles_intersect
-from img_core.reference import mesh_edges
+from img_core.geometry.intersections import overlapping_boxes, triangles_intersect
+from img_core.geometry.mesh_ops import mesh_edges
 
 
 def limit_strain(base: np.ndarray, moved: np.ndarray, faces: np.ndarray, max_strain: float,
@@ -62,7 +62,7 @@ def intersecting_pairs(vertices: np.ndarray, faces: np.ndarray,
                        candidates: np.ndarray | None = None) -> np.ndarray:
     """(P, 2) int64 pairs of triangles that intersect and share no vertex.
 
-    The narrow phase is ``img_core.metrics``' own, so the guard and the reported
+    The narrow phase is ``img_core.geometry.metrics``' own, so the guard and the reported
     self-intersection count agree. ``candidates`` (P', 2) restricts the test to those pairs.
     """
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from img_core.optim import CosineDecay, adam
+from img_core.training.optim import CosineDecay, adam
 
 WIDTHS = (3, 128, 256, 512, 512, 3)
 """Layer widths of every iMG network (the paper's 3-128-256-512-512-3, ReLU between)."""

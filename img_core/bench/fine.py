@@ -2,7 +2,7 @@
 with several options and seeds. Prints one table: PM distance (mm) and self-intersections of R2
 and R3, local meshes, seconds.
 
-    python -m img_core.fine.bench_fine --shapes rabbit,box,noisybox --seeds 1,2,3 \\
+    python -m img_core.bench.fine --shapes rabbit,box,noisybox --seeds 1,2,3 \\
         --variant "" --variant "holdout=0" --variant "beta_3=2"
 
 A variant is a comma-separated list of FineConfig fields (Python literals). Shapes: the
@@ -24,15 +24,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from img_core import bench_data as bd
 from img_core.api import generate
-from img_core.bench import noisy
-from img_core.fine.config import FineConfig
-from img_core.fine.stage import fine_mapping
-from img_core.metrics import pm_distance, self_intersections
-from img_core.normalize import fit_normalization
+from img_core.bench import data as bd
+from img_core.bench.run import noisy
+from img_core.geometry.intersections import self_intersections
+from img_core.geometry.metrics import pm_distance
+from img_core.geometry.normalize import fit_normalization
 from img_core.reference import icosphere_reference
-from img_core.runtime import retain_freed_memory
+from img_core.steps.fine.config import FineConfig
+from img_core.steps.fine.stage import fine_mapping
+from img_core.training.runtime import retain_freed_memory
 
 
 def _variant(text: str) -> dict[str, object]:
@@ -70,7 +71,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--cache", type=Path, default=None, help="folder of cached R2 meshes")
     args = ap.parse_args(argv)
-    retain_freed_memory()  # as img-capture does (img_core.runtime)
+    retain_freed_memory()  # as img-capture does (img_core.training.runtime)
     torch.set_num_threads(args.threads)
     variants = args.variant or [""]
     seeds = [int(s) for s in args.seeds.split(",")]

@@ -10,7 +10,7 @@
 Progress goes to stderr, tables to stdout. Every number is the PM distance in mm (mean ± std over
 the iMG seeds 0..S-1, one fixed input cloud per case, as in the paper), with the default
 configuration: unlike the paper, nothing is tuned per object. The protocol (sizes, point
-reduction, noise, which box ground truth) is documented in :mod:`img_core.bench_data`.
+reduction, noise, which box ground truth) is documented in :mod:`img_core.bench.data`.
 
 Cost: every (shape, condition, reference size) is S full iMG runs. Experiment 2 alone is 9 noise
 cells x 3 shapes per reference size; use --ref-vertices 2562 and fewer seeds on a CPU. Long runs
@@ -31,13 +31,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from img_core import bench_data as bd
-from img_core import metrics
 from img_core.api import PRECISIONS, generate, precision_name, resolve_device, resolve_precision
+from img_core.bench import data as bd
 from img_core.config import STAGES, ImgConfig, scaled_epochs
 from img_core.errors import ImgError, InputError
+from img_core.geometry import metrics
 from img_core.reference import ReferenceMesh, icosphere_reference
-from img_core.runtime import retain_freed_memory
+from img_core.training.runtime import retain_freed_memory
 
 log = logging.getLogger("img_core.bench")
 
@@ -369,7 +369,7 @@ def timing(r: Runner, sizes: Sequence[int], epoch_scale: float) -> bd.Section:
 HEAD_FLOOR = ("Shape", "truth V", "truth edge", "from the input points", "from all truth vertices",
               "Loop subdivision of the truth", "cloud's cube")
 NOTES_FLOOR = (
-    "Floors (img_core.bench_floor): the truth's own triangles, split in four twice, moved onto the "
+    "Floors (img_core.bench.floor): the truth's own triangles, split in four twice, moved onto the "
     "weighted local quadrics that fine mapping's final projection fits to a point set; PM "
     "distance (mm) to the truth. From the input points: what a mesh that follows the fine "
     "stage's surface scores with nothing else wrong (no web, fold or hole). From all truth "
@@ -383,7 +383,7 @@ NOTES_FLOOR = (
 
 def floor_section(shapes: Sequence[bd.Shape]) -> bd.Section:
     """How close a smooth surface made from each shape's input points gets to its truth."""
-    from img_core import bench_floor
+    from img_core.bench import floor as bench_floor
 
     rows = []
     for s in shapes:
@@ -404,7 +404,7 @@ def floor_section(shapes: Sequence[bd.Shape]) -> bd.Section:
 def sinkhorn_section() -> bd.Section:
     title = "Sinkhorn matching: speed and quality"
     try:
-        from img_core import bench_sinkhorn
+        from img_core.bench import sinkhorn as bench_sinkhorn
     except ImportError as exc:
         return bd.Section(title, notes=(f"skipped: {exc}",))
     return bd.Section(title, text=bench_sinkhorn.run())
@@ -421,7 +421,8 @@ def _precision_info(precision: str, device: str) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m img_core.bench", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m img_core.bench",
+                                description=__doc__.split("\n")[0])
     p.add_argument("--experiments", default="1,2,3,4",
                    help="comma list of 1,2,3,4, or none (e.g. with --floors)")
     p.add_argument("--ref-vertices", default="2562,36002", help="reference sizes (10 n^2 + 2)")
@@ -463,7 +464,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-self-intersections", action="store_true", help="skip that count")
     p.add_argument("--sinkhorn", action="store_true", help="add the Sinkhorn timing table")
     p.add_argument("--floors", action="store_true",
-                   help="add the accuracy floors table (img_core.bench_floor; no iMG runs)")
+                   help="add the accuracy floors table (img_core.bench.floor; no iMG runs)")
     p.add_argument("--all", action="store_true",
                    help="experiments 1-4, the Sinkhorn and the floors tables")
     p.add_argument("--markdown", action="store_true", help="GitHub tables on stdout")
@@ -482,7 +483,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         format="%(asctime)s %(message)s",
         datefmt="%H:%M:%S",
     )
-    retain_freed_memory()  # as img-capture does (img_core.runtime)
+    retain_freed_memory()  # as img-capture does (img_core.training.runtime)
     try:
         return _main(args)
     except ImgError as exc:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from img_core.errors import InputError
-from img_core.local_frames import weighted_fusion
+from img_core.geometry.frames import weighted_fusion
 
 WEIGHT_FLOOR = 1e-4
 """Added to every weight so that a vertex covered only by mesh boundaries (weight 0) still fuses."""

@@ -28,7 +28,8 @@ held out and a mesh whose network does not bring them closer to the cloud keeps 
 (``holdout``); R3 - R2 may not change any edge by more than its length (``max_strain``), and the
 displacement is halved around every self-intersection R2 does not have until none is left
 (``untangle``), so R3 never has more self-intersections than R2. On a cloud noisier than
-``max_noise`` the stage trains on the points near R2 only (:mod:`img_core.inliers`), or keeps R2.
+``max_noise`` the stage trains on the points near R2 only
+(:mod:`img_core.geometry.inliers`), or keeps R2.
 """
 
 from __future__ import annotations
@@ -42,24 +43,29 @@ import numpy as np
 import torch
 
 from img_core.errors import InputError
-from img_core.fine.blocks import default_tau_e, divide_into_blocks, local_planes, point_spacing
-from img_core.fine.config import FineConfig
-from img_core.fine.fusion import fuse_top_k
-from img_core.fine.local_meshes import LocalMeshes, build_local_meshes, local_faces
-from img_core.fine.safeguard import limit_strain, untangle
-from img_core.fine.scales import ScaleChoice, choose_scales
-from img_core.fine.surface import (
+from img_core.geometry.inliers import MIN_INLIERS, clean_share, isolated_rounds, noise_spacings
+from img_core.geometry.metrics import pm_distance_to_points
+from img_core.geometry.sampling import lloyd_samples
+from img_core.geometry.surface_fits import (
     fit_surface,
     project_to_local_quadrics,
     sample_surface,
     significant_share,
 )
-from img_core.inliers import MIN_INLIERS, clean_share, isolated_rounds, noise_spacings
-from img_core.metrics import pm_distance_to_points
-from img_core.mlp import BatchedMLP, FixedTargets, pad_sets, train_fixed
 from img_core.reference import ReferenceMesh
-from img_core.sampling import lloyd_samples
-from img_core.sinkhorn import SinkhornConfig, match_batched
+from img_core.steps.fine.blocks import (
+    default_tau_e,
+    divide_into_blocks,
+    local_planes,
+    point_spacing,
+)
+from img_core.steps.fine.config import FineConfig
+from img_core.steps.fine.fusion import fuse_top_k
+from img_core.steps.fine.local_meshes import LocalMeshes, build_local_meshes, local_faces
+from img_core.steps.fine.safeguard import limit_strain, untangle
+from img_core.steps.fine.scales import ScaleChoice, choose_scales
+from img_core.training.mlp import BatchedMLP, FixedTargets, pad_sets, train_fixed
+from img_core.transport.sinkhorn import SinkhornConfig, match_batched
 
 log = logging.getLogger(__name__)
 
@@ -312,7 +318,8 @@ def fine_mapping(
 
     ``hidden_dtype``: see :class:`BatchedMLP` (None: float32 throughout).
     ``skip_faces``: (F,) bool, the triangles of the holes of the cloud that the last fill
-    spanned (:mod:`img_core.holes`). No samples are drawn from them, and the vertices inside
+    spanned (:mod:`~img_core.geometry.holes`). No samples are
+    drawn from them, and the vertices inside
     (every triangle around them a hole's) stay where the fill put them: the quadrics of the
     nearest points, a hole's width away on its rim, dragged them into the object (the iPhone
     box scan at 36,002 vertices, seed 0: 36 of them moved 3-43 mm into the cube's open bottom
@@ -467,7 +474,7 @@ def _finish(p: np.ndarray, r2: np.ndarray, fused_r3: np.ndarray, faces: np.ndarr
 def _final_scales(p: np.ndarray, r3: np.ndarray, cfg: FineConfig,
                   stderr: bool = False) -> ScaleChoice:
     """The final projection's quadrics of ``r3``'s vertices: ``cfg``'s final settings, their
-    size chosen for sparse noise (:mod:`img_core.fine.scales`; the narrow ones alone when
+    size chosen for sparse noise (:mod:`img_core.steps.fine.scales`; the narrow ones alone when
     ``final_scale_gate`` is 0, as ``quadric_targets(..., final=True)``)."""
     h = cfg.surface_bandwidth
     h = None if h is None else h * cfg.final_bandwidth_scale
@@ -502,7 +509,7 @@ def cloud_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
     cloud's analogue of the PM distance: the mean of the points' distance to the mesh's
     triangles and the vertices' distance to the cloud's surface (their projection onto its local
     quadrics, ``quadric_targets``). No ground truth is involved. On a ``sparse`` noise cloud
-    (the final projection's test, :mod:`img_core.fine.scales`) the vertices' side uses the
+    (the final projection's test, :mod:`img_core.steps.fine.scales`) the vertices' side uses the
     quadrics of the scale each vertex needs: the narrow ones follow the moved points, and with
     them R2 at 36,002 vertices (box 40 % / 1 mm, seed 0) seemed closer than an R3 0.032 mm
     nearer the truth (0.2157 against 0.1833 mm).

@@ -6,7 +6,42 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from img_core.reference import mesh_edges
+from img_core.errors import InputError
+
+
+def as_points(name: str, points: np.ndarray) -> np.ndarray:
+    """``points`` as (N, 3) float64, or an InputError naming it."""
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise InputError(f"{name} must have shape (N, 3), got {points.shape}")
+    if points.shape[0] == 0:
+        raise InputError(f"{name} is empty")
+    if not np.isfinite(points).all():
+        raise InputError(f"{name} contains NaN or infinite coordinates")
+    return points.astype(np.float64)
+
+
+def as_faces(name: str, faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    """``faces`` as (F, 3) int64 indices into ``n_vertices``, or an InputError naming it."""
+    faces = np.asarray(faces)
+    if faces.ndim != 2 or faces.shape[1] != 3 or faces.shape[0] == 0:
+        raise InputError(f"{name} must have shape (F, 3) with F > 0, got {faces.shape}")
+    if not np.issubdtype(faces.dtype, np.integer):
+        raise InputError(f"{name} must hold integer vertex indices, got {faces.dtype}")
+    if faces.min() < 0 or faces.max() >= n_vertices:
+        raise InputError(f"{name} indexes vertices outside 0..{n_vertices - 1}")
+    return faces.astype(np.int64)
+
+
+def mesh_edges(faces: np.ndarray) -> np.ndarray:
+    """Unique undirected edges (E, 2) of triangles ``faces: (F, 3)``."""
+    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    if e.size == 0:
+        return e.astype(np.int64)
+    # One int64 key per edge: 1-D unique is ~20x faster than unique(axis=0), same order.
+    n = np.int64(e.max()) + 1
+    key = np.unique(e[:, 0].astype(np.int64) * n + e[:, 1])
+    return np.stack([key // n, key % n], axis=1)
 
 
 def face_cross(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

@@ -23,7 +23,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from img_core.fine.surface import (
+from img_core.geometry.surface_fits import (
     QuadricFits,
     fit_local_quadrics,
     order_for,

@@ -7,7 +7,8 @@ the second, so the benchmark tables can say which part of a gap to the paper is 
 Each floor keeps the ground truth's own connectivity (its triangles split in four, ``subdivisions``
 times, so no web, fold or missing part can count against it) and moves every vertex onto the
 surface that fine mapping's final projection makes of a point set: weighted local quadrics with
-the :class:`~img_core.fine.config.FineConfig` settings. Measured from the 2,500 input points, that
+the :class:`~img_core.steps.fine.config.FineConfig` settings.
+Measured from the 2,500 input points, that
 is the floor of a mesh that follows the fine stage's surface; from all of the truth's vertices, the
 floor of the surface model itself. Loop subdivision of the truth shows what any smooth surface
 through (near) the truth's vertices pays on a faceted truth.
@@ -22,10 +23,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from img_core import metrics
-from img_core.fine.config import FineConfig
-from img_core.fine.stage import quadric_targets
-from img_core.reference import mesh_edges
+from img_core.geometry import metrics
+from img_core.geometry.mesh_ops import mesh_edges
+from img_core.steps.fine.config import FineConfig
+from img_core.steps.fine.stage import quadric_targets
 
 
 @dataclass(frozen=True)

@@ -96,7 +96,7 @@ class FineConfig:
     1.2489 -> 1.2505 (at 2); 36,002 vertices (with the unfloored isolated test, at 2): rabbit
     0.1191 -> 0.1202, box 0.1275 -> 0.1267, Max Planck 0.0788 -> 0.0776."""
     final_scale_gate: float = 0.75
-    """Sparse-noise test of the final projection (:mod:`img_core.fine.scales`; 0: off): when
+    """Sparse-noise test of the final projection (:mod:`img_core.steps.fine.scales`; 0: off): when
     the median over R3's vertices of the leave-one-out score of the first ``final_scales``
     quadrics over the narrow ones' is below this, each vertex is projected onto the scale of
     lowest score among those scoring below ``final_scale_margin`` x the narrow one. Seed 0,
@@ -161,7 +161,7 @@ class FineConfig:
     60 % / 5 mm 0.54 / 0.34 / 0.22."""
     isolated_factor: float = 4.0
     """On a cloud that reads within ``max_noise``, the points whose offset from R2 differs from
-    their neighbours' by more than this many robust stds (:func:`img_core.inliers.
+    their neighbours' by more than this many robust stds (:func:`img_core.geometry.inliers.
     isolated_outliers`) are left out, when they are at least ``isolated_share`` of the cloud;
     inf: never. The noise reading is a median, and sparse noise (a share of points moved off a
     surface the rest lie on exactly) reads low under it: the box with 20 % of its points moved
@@ -177,12 +177,12 @@ class FineConfig:
     docs/benchmark-history.md. The clean shapes flag 22-26 points at 4, under
     ``isolated_share``, so they are untouched."""
     isolated_rounds: int = 3
-    """Rounds of the isolated-outlier test (:func:`img_core.inliers.isolated_rounds`), each on
-    the points the last one kept, for as long as a round flags at least ``isolated_share`` of
-    them. With many moved points, the least moved hide among each other until the farthest are
-    gone. From the benchmark's coarse meshes (seed 0, 2,562 vertices), fine PM in mm, 1 round
-    -> 3 (points left out): box 40 % / 3 mm 0.356 -> 0.320 (312 -> 421; coarse 0.326), 40 % / 1
-    mm 0.216 -> 0.209 (213 -> 295), 20 % / 1 mm 0.163 -> 0.160, 20 % / 3 mm 0.179 -> 0.180, Max
+    """Rounds of the isolated-outlier test (:func:`~img_core.geometry.inliers.isolated_rounds`),
+    each on the points the last one kept, for as long as a round flags at least ``isolated_share``
+    of them. With many moved points, the least moved hide among each other until the farthest are
+    gone. From the benchmark's coarse meshes (seed 0, 2,562 vertices), fine PM in mm, 1 round ->
+    3 (points left out): box 40 % / 3 mm 0.356 -> 0.320 (312 -> 421; coarse 0.326), 40 % / 1 mm
+    0.216 -> 0.209 (213 -> 295), 20 % / 1 mm 0.163 -> 0.160, 20 % / 3 mm 0.179 -> 0.180, Max
     Planck 20 % / 3 mm 0.144 -> 0.139; the other noisy cells stop after one round (see
     docs/benchmark-history.md)."""
     isolated_max_density: float = 2.0
@@ -209,7 +209,7 @@ class FineConfig:
     that a global-only test flagged on clean Max Planck cost 0.013 mm)."""
     isolated_max_side_share: float = 0.8
     """A round of the isolated-outlier test whose flagged points lie more than this share on
-    one side of R2 (and by more than 3 binomial stds; :func:`img_core.inliers.one_sided`) is
+    one side of R2 (and by more than 3 binomial stds; :func:`~img_core.geometry.inliers.one_sided`)
     R2's own bias and leaves nothing out; 1: no check. Moved points lie inside and outside R2
     alike: over the benchmark's noisy cells (seed 0, 2,562 vertices) every round that counted
     had 41-64 % of its points outside. Where R2 rounds a clean box's edges the points there

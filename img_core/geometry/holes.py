@@ -36,7 +36,7 @@ from scipy.sparse.linalg import spsolve
 from scipy.spatial import cKDTree
 
 from img_core.errors import InputError
-from img_core.mesh_ops import graph_laplacian
+from img_core.geometry.mesh_ops import graph_laplacian
 
 log = logging.getLogger(__name__)
 

@@ -10,15 +10,15 @@ import torch
 from scipy.spatial import cKDTree
 
 from img_core.errors import InputError
-from img_core.inliers import MIN_INLIERS, clean_share, noise_spacings
-from img_core.local_frames import LocalFrame, local_frame, weighted_fusion
-from img_core.mesh_ops import Surface
-from img_core.metrics import pm_distance_to_points
-from img_core.mlp import BatchedMLP, FixedTargets, Progress, pad_sets, train_fixed
+from img_core.geometry.frames import LocalFrame, local_frame, weighted_fusion
+from img_core.geometry.inliers import MIN_INLIERS, clean_share, noise_spacings
+from img_core.geometry.mesh_ops import Surface
+from img_core.geometry.metrics import pm_distance_to_points
+from img_core.geometry.relax import relax_tangential
+from img_core.geometry.sampling import lloyd_samples
 from img_core.reference import ReferenceMesh
-from img_core.relax import relax_tangential
-from img_core.sampling import lloyd_samples
-from img_core.sinkhorn import SinkhornConfig, match_batched
+from img_core.training.mlp import BatchedMLP, FixedTargets, Progress, pad_sets, train_fixed
+from img_core.transport.sinkhorn import SinkhornConfig, match_batched
 
 log = logging.getLogger(__name__)
 
@@ -75,7 +75,7 @@ class CoarseConfig:
     """Step multiplier of the training (both passes, with a second) on dense reference meshes
     (see ``dense_vertices``)."""
     relax_iterations: int = 20
-    """Tangential relaxation of R2 (:mod:`img_core.relax`, where it is measured) at 36,002
+    """Tangential relaxation of R2 (:mod:`img_core.geometry.relax`, where it is measured) at 36,002
     vertices, scaled with the vertex count (1 at 2,562) so that it reaches as far across the
     surface at every resolution; 0: none. At 2,562 vertices 50 iterations moved the vertices
     far enough to cut corners (Max Planck R2 0.204 -> 0.224 mm)."""
@@ -113,7 +113,8 @@ class CoarseConfig:
     0.291 -> 0.249 / 0.296."""
     max_noise: float = 0.25
     """Coarse mapping trains on all points only when the cloud's noise
-    (:func:`img_core.inliers.noise_spacings`) is at most this many point spacings; above it, on
+    (:func:`~img_core.geometry.inliers.noise_spacings`) is at
+    most this many point spacings; above it, on
     the points near R1 (``outlier_factors``), as fine mapping does near R2
     (``FineConfig.max_noise``). inf: always on all points. The clean benchmark shapes read
     0.00-0.12, the iPhone box scan 0.05, so they are untouched. On all points the local MLPs
@@ -129,8 +130,8 @@ class CoarseConfig:
     moved by up to 0.12 (0.70) the inliers win, 0.0049 against 0.0103."""
     outlier_factors: tuple[float, ...] = (2.0, 1.5, 1.0, 0.75, 0.5)
     """Robust-std factors of the points' distance to R1 tried in turn on a cloud noisier than
-    ``max_noise`` (:func:`img_core.inliers.clean_share`); the first whose inliers read within
-    ``max_noise`` is used. When none does, all points are. Empty: always all points."""
+    ``max_noise`` (:func:`~img_core.geometry.inliers.clean_share`); the first whose inliers
+    read within ``max_noise`` is used. When none does, all points are. Empty: always all points."""
     residual: bool = True
     """Each MLP learns the displacement of its local mesh from R1 (output added to the unenlarged
     input, last layer zeroed so training starts at R1) instead of its position; it converges in
@@ -168,7 +169,7 @@ class CoarseResult:
     samples: int = 0
     """Lloyd samples drawn, over all trained local meshes (``CoarseConfig.sample_ratio``)."""
     noise: float = 0.0
-    """The cloud's noise in point spacings (:func:`img_core.inliers.noise_spacings`)."""
+    """The cloud's noise in point spacings (:func:`img_core.geometry.inliers.noise_spacings`)."""
     outliers: int = 0
     """Points left out as outliers of a noisy cloud (``CoarseConfig.max_noise``)."""
 
@@ -234,7 +235,8 @@ def coarse_mapping(
 
     ``hidden_dtype``: see :class:`BatchedMLP` (None: float32 throughout).
     ``skip_faces``: (F,) bool, triangles of R1 to draw no input samples from: the holes of the
-    cloud that were filled (:mod:`img_core.holes`). Samples there would be matched to the hole's
+    cloud that were filled (:mod:`~img_core.geometry.holes`).
+    Samples there would be matched to the hole's
     rim and drag the filled surface back into it; without them the MLP carries the surrounding
     displacement across.
     """

@@ -19,8 +19,8 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from img_core.errors import InputError
-from img_core.fine.blocks import Blocks
-from img_core.fine.config import FineConfig
+from img_core.steps.fine.blocks import Blocks
+from img_core.steps.fine.config import FineConfig
 
 
 @dataclass(frozen=True)

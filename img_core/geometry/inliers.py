@@ -19,10 +19,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from img_core.fine.blocks import point_spacing
-from img_core.fine.surface import surface_noise
-from img_core.mesh_ops import Surface, face_cross
-from img_core.metrics import point_to_mesh
+from img_core.geometry.cloud import point_spacing
+from img_core.geometry.mesh_ops import Surface, face_cross
+from img_core.geometry.metrics import point_to_mesh
+from img_core.geometry.surface_fits import surface_noise
 
 log = logging.getLogger(__name__)
 
