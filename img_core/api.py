@@ -12,7 +12,7 @@ import torch
 
 from img_core.config import STAGES, ImgConfig
 from img_core.errors import InputError
-from img_core.geometry.cloud import point_spacing
+from img_core.geometry.cloud import measure_cloud
 from img_core.geometry.holes import fill_holes
 from img_core.geometry.intersections import self_intersections
 from img_core.geometry.normalize import Normalization, check_points, fit_normalization
@@ -176,10 +176,10 @@ def generate(
     rng = np.random.default_rng(int(seed))
     results: list[StageResult] = []
 
-    spacing = point_spacing(p)
+    cloud = measure_cloud(p)  # the facts every step uses, measured once
 
     def filled(vertices: np.ndarray, last: bool, start: np.ndarray | None):
-        fill = fill_holes(vertices, ref.faces, p, spacing, cfg.holes)
+        fill = fill_holes(vertices, ref.faces, p, cloud.spacing, cfg.holes)
         # No step follows the last one's fill to untangle it, so where it tangles the mesh
         # beyond both the step's output and its input (``start``; None: the sphere, which has
         # none) it is held back around the pairs it adds (``untangle``: the count ends at most
@@ -215,7 +215,7 @@ def generate(
     if "coarse" in names:
         t0 = time.perf_counter()
         c = coarse_mapping(p, ref, current, cfg.coarse, cfg.sinkhorn, gen, rng, dev, progress,
-                           low, skip_faces=holes)
+                           low, skip_faces=holes, cloud=cloud)
         current, n_filled, holes, counted = filled(c.vertices, names[-1] == "coarse", current)
         results.append(
             StageResult(
@@ -231,7 +231,7 @@ def generate(
 
         t0 = time.perf_counter()
         f = fine_mapping(p, ref, current, cfg.fine, cfg.sinkhorn, gen, dev, progress, low,
-                         skip_faces=holes)
+                         skip_faces=holes, cloud=cloud)
         current, n_filled, _, counted = filled(f.vertices, True, current)
         results.append(
             StageResult(

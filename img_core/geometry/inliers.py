@@ -19,10 +19,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from img_core.geometry.cloud import point_spacing
+from img_core.geometry.cloud import measure_cloud
 from img_core.geometry.mesh_ops import Surface, face_cross
 from img_core.geometry.metrics import point_to_mesh
-from img_core.geometry.surface_fits import surface_noise
 
 log = logging.getLogger(__name__)
 
@@ -39,15 +38,6 @@ class Inliers:
     factor: float
     noise: float
     """``noise_spacings`` of ``points``."""
-
-
-def noise_spacings(points: np.ndarray, spacing: float | None = None) -> float:
-    """The noise of ``points: (N, 3)`` in point spacings (``surface.surface_noise``).
-
-    The clean benchmark shapes read 0.00-0.12; the paper's noise 40 % / 3 mm reads 0.19 (box)
-    to 0.40 (Max Planck)."""
-    s = point_spacing(points) if spacing is None else spacing
-    return surface_noise(points) / max(s, 1e-300)
 
 
 def within(distances: np.ndarray, factor: float) -> np.ndarray:
@@ -82,12 +72,11 @@ def clean_share(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
         kept = points[within(d, factor)]
         if len(kept) < min_points:
             return None
-        spacing = point_spacing(kept)
-        noise = noise_spacings(kept, spacing)
+        facts = measure_cloud(kept)
         log.info("%s: %d of %d points within %g robust stds, noise %.3f spacings",
-                 stage, len(kept), len(points), factor, noise)
-        if noise <= max_noise:
-            return Inliers(kept, spacing, factor, noise)
+                 stage, len(kept), len(points), factor, facts.noise)
+        if facts.noise <= max_noise:
+            return Inliers(kept, facts.spacing, factor, facts.noise)
     return None
 
 

@@ -10,8 +10,9 @@ import torch
 from scipy.spatial import cKDTree
 
 from img_core.errors import InputError
+from img_core.geometry.cloud import CloudFacts, measure_cloud
 from img_core.geometry.frames import LocalFrame, local_frame, weighted_fusion
-from img_core.geometry.inliers import MIN_INLIERS, clean_share, noise_spacings
+from img_core.geometry.inliers import MIN_INLIERS, clean_share
 from img_core.geometry.mesh_ops import Surface
 from img_core.geometry.metrics import pm_distance_to_points
 from img_core.geometry.relax import relax_tangential
@@ -113,7 +114,7 @@ class CoarseConfig:
     0.291 -> 0.249 / 0.296."""
     max_noise: float = 0.25
     """Coarse mapping trains on all points only when the cloud's noise
-    (:func:`~img_core.geometry.inliers.noise_spacings`) is at
+    (:func:`~img_core.geometry.cloud.noise_spacings`) is at
     most this many point spacings; above it, on
     the points near R1 (``outlier_factors``), as fine mapping does near R2
     (``FineConfig.max_noise``). inf: always on all points. The clean benchmark shapes read
@@ -169,7 +170,7 @@ class CoarseResult:
     samples: int = 0
     """Lloyd samples drawn, over all trained local meshes (``CoarseConfig.sample_ratio``)."""
     noise: float = 0.0
-    """The cloud's noise in point spacings (:func:`img_core.geometry.inliers.noise_spacings`)."""
+    """The cloud's noise in point spacings (:func:`img_core.geometry.cloud.noise_spacings`)."""
     outliers: int = 0
     """Points left out as outliers of a noisy cloud (``CoarseConfig.max_noise``)."""
 
@@ -230,6 +231,7 @@ def coarse_mapping(
     progress: Progress | None = None,
     hidden_dtype: torch.dtype | None = None,
     skip_faces: np.ndarray | None = None,
+    cloud: CloudFacts | None = None,
 ) -> CoarseResult:
     """Deform each local mesh C_i of R1 (V, 3) onto its local cloud of ``points`` (N, 3).
 
@@ -242,7 +244,7 @@ def coarse_mapping(
     """
     local = reference.coarse
     epochs, refine_epochs = pass_epochs(config, r1.shape[0])
-    noise = noise_spacings(points)
+    noise = (measure_cloud(points) if cloud is None else cloud.check(points)).noise
     n_all = len(points)
     if noise > config.max_noise and config.outlier_factors:
         share = clean_share(points, r1, reference.faces, config.max_noise,

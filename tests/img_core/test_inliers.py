@@ -6,11 +6,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from img_core.errors import InputError
+from img_core.geometry.cloud import measure_cloud, noise_spacings, point_spacing
 from img_core.geometry.inliers import (
     clean_share,
     isolated_outliers,
     isolated_rounds,
-    noise_spacings,
     one_sided,
     signed_offsets,
     within,
@@ -46,6 +47,18 @@ def test_noise_reading_is_low_on_a_clean_surface_and_high_with_moved_points(
     assert noise_spacings(noisy) > 0.4
     # in point spacings: the reading does not change with the cloud's scale
     assert np.isclose(noise_spacings(10 * noisy), noise_spacings(noisy))
+
+
+def test_cloud_facts_hold_the_spacing_and_noise_and_belong_to_their_cloud(
+        on_ellipsoid, move_points):
+    noisy, _ = move_points(on_ellipsoid(2500, 0), np.random.default_rng(1), 0.6, 0.05)
+    facts = measure_cloud(noisy)
+    assert facts.count == len(noisy)
+    assert facts.spacing == point_spacing(noisy)
+    assert facts.noise == noise_spacings(noisy) > 0.4
+    assert facts.check(noisy) is facts
+    with pytest.raises(InputError, match="2500 points, given 2499"):
+        facts.check(noisy[1:])
 
 
 def test_clean_share_keeps_the_unmoved_points_and_reads_within_max_noise(

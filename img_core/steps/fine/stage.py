@@ -43,7 +43,8 @@ import numpy as np
 import torch
 
 from img_core.errors import InputError
-from img_core.geometry.inliers import MIN_INLIERS, clean_share, isolated_rounds, noise_spacings
+from img_core.geometry.cloud import CloudFacts, measure_cloud
+from img_core.geometry.inliers import MIN_INLIERS, clean_share, isolated_rounds
 from img_core.geometry.metrics import pm_distance_to_points
 from img_core.geometry.sampling import lloyd_samples
 from img_core.geometry.surface_fits import (
@@ -57,7 +58,6 @@ from img_core.steps.fine.blocks import (
     default_tau_e,
     divide_into_blocks,
     local_planes,
-    point_spacing,
 )
 from img_core.steps.fine.config import FineConfig
 from img_core.steps.fine.fusion import fuse_top_k
@@ -313,6 +313,7 @@ def fine_mapping(
     progress: Progress | None = None,
     hidden_dtype: torch.dtype | None = None,
     skip_faces: np.ndarray | None = None,
+    cloud: CloudFacts | None = None,
 ) -> FineResult:
     """Deform R2 ``r2_vertices: (V, 3)`` onto ``points: (N, 3)`` (normalised frame) -> R3.
 
@@ -343,8 +344,8 @@ def fine_mapping(
     rng = np.random.default_rng(int(torch.randint(0, 2**62, (1,), generator=gen)))
     dev = torch.device(device)
     t0 = time.perf_counter()
-    spacing = point_spacing(p)
-    noise = noise_spacings(p, spacing)
+    facts = measure_cloud(p) if cloud is None else cloud.check(p)
+    spacing, noise = facts.spacing, facts.noise
     n_outliers = n_isolated = 0
     gate_noise = noise
     if noise > cfg.max_noise:
@@ -498,9 +499,9 @@ def _drop_isolated(points: np.ndarray, r2: np.ndarray, faces: np.ndarray, cfg: F
     if n == 0:
         return points, spacing, noise, 0
     kept = points[~drop]
-    spacing = point_spacing(kept)
+    facts = measure_cloud(kept)
     log.info("fine: %d isolated outliers of %d points left out", n, len(points))
-    return kept, spacing, noise_spacings(kept, spacing), n
+    return kept, facts.spacing, facts.noise, n
 
 
 def cloud_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
