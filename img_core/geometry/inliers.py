@@ -19,9 +19,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from img_core.geometry.closest import Surface, point_to_mesh
 from img_core.geometry.cloud import measure_cloud
-from img_core.geometry.mesh_ops import Surface, face_cross
-from img_core.geometry.metrics import point_to_mesh
+from img_core.geometry.mesh_ops import face_cross
 
 log = logging.getLogger(__name__)
 

@@ -1,5 +1,5 @@
-"""Geometry of a triangle mesh on arrays: vertex normals, the edge graph's Laplacian, and the
-closest point on (and distance to) a surface."""
+"""Geometry of a triangle mesh on arrays: checked inputs, edges, face normals, vertex normals
+and the edge graph's Laplacian. Closest points on a surface: :mod:`img_core.geometry.closest`."""
 
 from __future__ import annotations
 
@@ -68,42 +68,3 @@ def graph_laplacian(faces: np.ndarray, n_vertices: int) -> sp.csr_matrix:
     cols = np.concatenate([e[:, 1], e[:, 0]])
     adj = sp.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(n_vertices, n_vertices))
     return (sp.diags(np.asarray(adj.sum(axis=1)).ravel()) - adj).tocsr()
-
-
-class Surface:
-    """Closest points on, and distances to, a fixed triangle surface (Open3D ray-casting scene,
-    float32).
-
-    Coordinates are centred on the surface's bounding-box centre first, which keeps float32
-    precise for surfaces far from the origin.
-    """
-
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
-        import open3d as o3d
-
-        self._o3d = o3d
-        v = np.asarray(vertices, np.float64)
-        self._centre = 0.5 * (v.min(axis=0) + v.max(axis=0))
-        self._scene = o3d.t.geometry.RaycastingScene()
-        self._scene.add_triangles(
-            o3d.core.Tensor((v - self._centre).astype(np.float32)),
-            o3d.core.Tensor(np.asarray(faces).astype(np.uint32)),
-        )
-
-    def _query(self, points: np.ndarray):
-        return self._o3d.core.Tensor((np.asarray(points) - self._centre).astype(np.float32))
-
-    def closest(self, points: np.ndarray) -> np.ndarray:
-        """(N, 3) float64: the surface's closest point to each of ``points: (N, 3)``."""
-        return self.closest_with_faces(points)[0]
-
-    def closest_with_faces(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(N, 3) float64 closest surface points of ``points: (N, 3)`` and (N,) int64 the
-        triangle each lies on."""
-        found = self._scene.compute_closest_points(self._query(points))
-        feet = found["points"].numpy().astype(np.float64) + self._centre
-        return feet, found["primitive_ids"].numpy().astype(np.int64)
-
-    def distance(self, points: np.ndarray) -> np.ndarray:
-        """(N,) float64: the distance of each of ``points: (N, 3)`` to the surface."""
-        return self._scene.compute_distance(self._query(points)).numpy().astype(np.float64)

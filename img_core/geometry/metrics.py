@@ -1,5 +1,8 @@
 """Evaluation metrics of an isomorphic mesh: PM distance (paper eq. PM), Chamfer distance and
-the isomorphism check. Self-intersection counts: :mod:`img_core.geometry.intersections`."""
+the isomorphism check. Not used in training: the PM distance is measured with Open3D (imported
+here only, when a distance is asked for), an implementation independent of the steps' own
+closest-point query (:mod:`img_core.geometry.closest`). Self-intersections:
+:mod:`img_core.geometry.intersections`."""
 
 from __future__ import annotations
 
@@ -8,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from img_core.geometry.mesh_ops import Surface, as_faces, as_points
+from img_core.geometry.mesh_ops import as_faces, as_points
 
 
 @dataclass(frozen=True)
@@ -36,7 +39,7 @@ def point_to_mesh(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -
     points = as_points("points", points)
     vertices = as_points("vertices", vertices)
     faces = as_faces("faces", faces, vertices.shape[0])
-    return Surface(vertices, faces).distance(points)
+    return _Open3DSurface(vertices, faces).distance(points)
 
 
 def pm_distance(
@@ -47,11 +50,6 @@ def pm_distance(
     to_mesh = float(point_to_mesh(truth_vertices, vertices, faces).mean())
     return PMDistance(mesh_to_truth=to_truth, truth_to_mesh=to_mesh,
                       value=0.5 * (to_truth + to_mesh))
-
-
-def pm_distance_to_points(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> float:
-    """One-sided PM distance: mean distance of the (N, 3) input points to the mesh surface."""
-    return float(point_to_mesh(points, vertices, faces).mean())
 
 
 def chamfer(a: np.ndarray, b: np.ndarray) -> float:
@@ -91,3 +89,40 @@ def is_isomorphic(
     return bool(np.array_equal(_canonical_faces(faces), _canonical_faces(reference_faces)))
 
 
+class _Open3DSurface:
+    """Distances to a fixed triangle surface by Open3D's ray-casting scene (float32): the
+    evaluation's reference implementation, independent of the steps' own query.
+
+    Coordinates are centred on the surface's bounding-box centre first, which keeps float32
+    precise for surfaces far from the origin.
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
+        import open3d as o3d
+
+        self._o3d = o3d
+        v = np.asarray(vertices, np.float64)
+        self._centre = 0.5 * (v.min(axis=0) + v.max(axis=0))
+        self._scene = o3d.t.geometry.RaycastingScene()
+        self._scene.add_triangles(
+            o3d.core.Tensor((v - self._centre).astype(np.float32)),
+            o3d.core.Tensor(np.asarray(faces).astype(np.uint32)),
+        )
+
+    def _query(self, points: np.ndarray):
+        return self._o3d.core.Tensor((np.asarray(points) - self._centre).astype(np.float32))
+
+    def closest(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) float64: the surface's closest point to each of ``points: (N, 3)``."""
+        return self.closest_with_faces(points)[0]
+
+    def closest_with_faces(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 3) float64 closest surface points of ``points: (N, 3)`` and (N,) int64 the
+        triangle each lies on."""
+        found = self._scene.compute_closest_points(self._query(points))
+        feet = found["points"].numpy().astype(np.float64) + self._centre
+        return feet, found["primitive_ids"].numpy().astype(np.int64)
+
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        """(N,) float64: the distance of each of ``points: (N, 3)`` to the surface."""
+        return self._scene.compute_distance(self._query(points)).numpy().astype(np.float64)

@@ -34,7 +34,8 @@ from __future__ import annotations
 import numpy as np
 
 from img_core.errors import InputError
-from img_core.geometry.mesh_ops import Surface, graph_laplacian, vertex_normals
+from img_core.geometry.closest import Surface
+from img_core.geometry.mesh_ops import graph_laplacian, vertex_normals
 
 
 def relax_tangential(

@@ -10,11 +10,10 @@ import torch
 from scipy.spatial import cKDTree
 
 from img_core.errors import InputError
+from img_core.geometry.closest import Surface, mean_distance_to_mesh
 from img_core.geometry.cloud import CloudFacts, measure_cloud
 from img_core.geometry.frames import LocalFrame, local_frame, weighted_fusion
 from img_core.geometry.inliers import MIN_INLIERS, clean_share
-from img_core.geometry.mesh_ops import Surface
-from img_core.geometry.metrics import pm_distance_to_points
 from img_core.geometry.relax import relax_tangential
 from img_core.geometry.sampling import lloyd_samples
 from img_core.reference import ReferenceMesh
@@ -348,8 +347,8 @@ def coarse_mapping(
     vertices = relax_tangential(vertices, reference.faces, r1, n_relax, config.relax_step)
     kept_r1 = False
     if config.keep_better:
-        after = pm_distance_to_points(vertices, reference.faces, points)
-        before = pm_distance_to_points(r1, reference.faces, points)
+        after = mean_distance_to_mesh(vertices, reference.faces, points)
+        before = mean_distance_to_mesh(r1, reference.faces, points)
         if not after < before:
             log.info("coarse: R2 is no closer to the cloud than R1 (%.4g vs %.4g); keeping R1",
                      after, before)

@@ -10,9 +10,10 @@ import pytest
 import torch
 
 from img_core.errors import InputError
+from img_core.geometry.closest import mean_distance_to_mesh
 from img_core.geometry.inliers import drop_outliers
 from img_core.geometry.intersections import self_intersections
-from img_core.geometry.metrics import pm_distance, pm_distance_to_points
+from img_core.geometry.metrics import pm_distance
 from img_core.geometry.sampling import fibonacci_sphere
 from img_core.reference import geodesic_icosphere, icosphere_reference
 from img_core.steps.fine.config import FineConfig
@@ -213,7 +214,7 @@ def test_the_two_sided_cloud_distance_does_not_reward_vertices_off_the_surface()
     on = ref.vertices
     for off in (1.001 * on, 1.003 * on):
         assert pm_distance(on, ref.faces, tv, tf).value < pm_distance(off, ref.faces, tv, tf).value
-        assert pm_distance_to_points(off, ref.faces, points) < pm_distance_to_points(
+        assert mean_distance_to_mesh(off, ref.faces, points) < mean_distance_to_mesh(
             on, ref.faces, points)
         assert cloud_distance(points, on, ref.faces, FineConfig()) < cloud_distance(
             points, off, ref.faces, FineConfig())

@@ -13,7 +13,6 @@ from img_core.geometry.metrics import (
     chamfer,
     is_isomorphic,
     pm_distance,
-    pm_distance_to_points,
     point_to_mesh,
 )
 
@@ -52,14 +51,6 @@ def test_pm_distance_concentric_spheres(sphere: trimesh.Trimesh) -> None:
 def test_pm_distance_identical_meshes_is_zero(sphere: trimesh.Trimesh) -> None:
     result = pm_distance(sphere.vertices, sphere.faces, sphere.vertices, sphere.faces)
     assert result.value == pytest.approx(0.0, abs=1e-6)
-
-
-def test_pm_distance_to_points(sphere: trimesh.Trimesh) -> None:
-    rng = np.random.default_rng(0)
-    directions = rng.normal(size=(500, 3))
-    points = 1.2 * directions / np.linalg.norm(directions, axis=1, keepdims=True)
-    assert pm_distance_to_points(sphere.vertices, sphere.faces, points) == pytest.approx(
-        0.2, abs=3e-3)
 
 
 def test_chamfer_known_offset() -> None:

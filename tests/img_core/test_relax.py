@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from img_core.errors import InputError
+from img_core.geometry.closest import Surface
 from img_core.geometry.intersections import self_intersections
-from img_core.geometry.mesh_ops import Surface, vertex_normals
+from img_core.geometry.mesh_ops import vertex_normals
 from img_core.geometry.relax import relax_tangential
 from img_core.reference import geodesic_icosphere
 from img_core.steps.coarse_map import CoarseConfig, pass_epochs, relax_iterations

@@ -43,9 +43,9 @@ import numpy as np
 import torch
 
 from img_core.errors import InputError
+from img_core.geometry.closest import mean_distance_to_mesh
 from img_core.geometry.cloud import CloudFacts, measure_cloud
 from img_core.geometry.inliers import MIN_INLIERS, clean_share, isolated_rounds
-from img_core.geometry.metrics import pm_distance_to_points
 from img_core.geometry.sampling import lloyd_samples
 from img_core.geometry.surface_fits import (
     fit_surface,
@@ -70,6 +70,9 @@ from img_core.transport.sinkhorn import SinkhornConfig, match_batched
 log = logging.getLogger(__name__)
 
 Progress = Callable[[str, int, int], None]
+
+_CLOSER = 1e-6
+"""Relative margin by which R3 must be closer to the cloud than R2 to replace it."""
 
 _SINKHORN_ENTRIES = 4_000_000
 """Padded cost-matrix entries (problems x N x M) solved in one batched Sinkhorn call."""
@@ -528,17 +531,20 @@ def cloud_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
     else:
         onto = quadric_targets(points, vertices, cfg)
     off = float(np.linalg.norm(onto - vertices, axis=1).mean())
-    return 0.5 * (pm_distance_to_points(vertices, faces, points) + off)
+    return 0.5 * (mean_distance_to_mesh(vertices, faces, points) + off)
 
 
 def _closer(points: np.ndarray, r3: np.ndarray, faces: np.ndarray, cfg: FineConfig,
             r2_distance: float, sparse: bool = False) -> bool:
-    """Whether R3's ``cloud_distance`` is below ``r2_distance`` (R2's)."""
+    """Whether R3's ``cloud_distance`` is below ``r2_distance`` (R2's) by more than the
+    networks' float32 rounding (``_CLOSER``): an untrained R3 is R2 to that rounding, and exact
+    float64 distances would otherwise tell them apart."""
     distance = cloud_distance(points, r3, faces, cfg, sparse)
-    if not distance < r2_distance:
+    closer = distance < (1.0 - _CLOSER) * r2_distance
+    if not closer:
         log.info("fine: R3 is no closer to the cloud than R2 (%.4g vs %.4g); keeping R2",
                  distance, r2_distance)
-    return distance < r2_distance
+    return closer
 
 
 def _cloud_targets(points: np.ndarray, lm: LocalMeshes, j: int, loc: _Local) -> np.ndarray:
