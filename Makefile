@@ -14,10 +14,12 @@ demo: setup
 test: lint
 	OMP_NUM_THREADS=$${OMP_NUM_THREADS:-1} $(PY) -m pytest
 
-# The lint step: style, then the import layers of img_core (pyproject.toml [tool.importlinter]).
+# The lint step: style, the import layers of img_core (pyproject.toml [tool.importlinter]) and
+# its types (mypy, [tool.mypy]).
 lint: setup
 	$(PY) -m ruff check capture img_core tests
 	$(VENV)/bin/lint-imports
+	$(PY) -m mypy
 
 bench: setup
 	$(PY) -m img_core.bench

@@ -6,6 +6,7 @@ import logging
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import cast
 
 import numpy as np
 import torch
@@ -41,7 +42,9 @@ class StageResult:
         """Intersecting triangle pairs of this stage's mesh: the count :func:`generate` made
         when it weighed the stage's hole fill, or a new count."""
         counted = self.details.get("self_intersections")
-        return int(self_intersections(self.vertices, faces) if counted is None else counted)
+        if counted is None:
+            return self_intersections(self.vertices, faces)
+        return int(cast(int, counted))
 
 
 @dataclass(frozen=True)

@@ -33,11 +33,11 @@ def read_points(path: str | Path) -> np.ndarray:
         elif suffix in (".off", ".stl"):
             import trimesh
 
-            pts = np.asarray(trimesh.load(p, force="mesh", process=False).vertices)
+            pts = np.asarray(trimesh.load(p, force="mesh", process=False).vertices)  # type: ignore[attr-defined]
         else:
             import open3d as o3d
 
-            pts = np.asarray(o3d.io.read_point_cloud(str(p)).points)
+            pts = np.asarray(o3d.io.read_point_cloud(str(p)).points)  # type: ignore[arg-type]
     except InputError:
         raise
     except Exception as exc:

@@ -65,7 +65,8 @@ PAPER_TABLE1 = {  # Experiment 1, 36,002 vertices, clean: (global, coarse, fine)
 PAPER_TABLE4_CLEAN = {"rabbit": (0.13, 0.00), "maxplanck": (0.16, 0.00), "box": (0.23, 0.01)}
 PAPER_TABLE4_NOISY = {"rabbit": (0.56, 0.02), "maxplanck": (0.58, 0.02), "box": (1.21, 0.06)}
 """Table 4 (2,562 vertices, after fine mapping); noisy: delta = 40 %, sigma = 3 mm."""
-PAPER_TABLE3_BOX = {"scanned_mesh": 2.35, "img": (1.47, 0.08)}
+PAPER_TABLE3_BOX: dict[str, float | tuple[float, float]] = {
+    "scanned_mesh": 2.35, "img": (1.47, 0.08)}
 NOISE_GRID = tuple((d, s) for d in (20.0, 40.0, 60.0) for s in (1.0, 3.0, 5.0))
 """Experiment 2: (delta %, sigma mm); the paper shows this grid only as a figure."""
 TABLE4_NOISE = (40.0, 3.0)

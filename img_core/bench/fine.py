@@ -20,6 +20,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import fields
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -36,9 +37,9 @@ from img_core.steps.fine.stage import fine_mapping
 from img_core.training.runtime import retain_freed_memory
 
 
-def _variant(text: str) -> dict[str, object]:
+def _variant(text: str) -> dict[str, Any]:
     names = {f.name for f in fields(FineConfig)}
-    out: dict[str, object] = {}
+    out: dict[str, Any] = {}
     for item in filter(None, (t.strip() for t in text.split(","))):
         key, _, value = item.partition("=")
         if key.strip() not in names:
@@ -54,10 +55,15 @@ def _shape(name: str, data_dir) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return noisy(s, float(delta), float(sigma), 0), s.truth_vertices, s.truth_faces
     if name == "noisybox":
         box = bd.load_shape("box", data_dir)
-        return bd.load_authors_noisy_box(data_dir), box.truth_vertices, box.truth_faces
+        cloud = bd.load_authors_noisy_box(data_dir)
+        if cloud is None:
+            raise SystemExit(f"error: {bd.AUTHORS_NOISY_BOX} not found under {data_dir}")
+        return cloud, box.truth_vertices, box.truth_faces
     if name == "scan":
-        s = bd.load_scan_box(data_dir)
-        return s.points, s.truth_vertices, s.truth_faces
+        scan = bd.load_scan_box(data_dir)
+        if scan is None:
+            raise SystemExit(f"error: {bd.SCAN_BOX} not found under {data_dir}")
+        return scan.points, scan.truth_vertices, scan.truth_faces
     s = bd.load_shape(name, data_dir)
     return s.points, s.truth_vertices, s.truth_faces
 

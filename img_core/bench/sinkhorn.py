@@ -60,7 +60,7 @@ def _bunny(n: int, gen: torch.Generator) -> torch.Tensor | None:
         return None
     import trimesh
 
-    vertices = torch.tensor(np.asarray(trimesh.load(path, process=False).vertices),
+    vertices = torch.tensor(np.asarray(trimesh.load(path, process=False).vertices),  # type: ignore[attr-defined]
                             dtype=torch.float32)
     pick = torch.randperm(len(vertices), generator=gen)[:n]
     return _unit(vertices[pick])
@@ -88,11 +88,11 @@ def _global_rows(config: SinkhornConfig, n: int, repeat: int, gen: torch.Generat
     dense = dataclasses.replace(config, dense_limit=n * n)
     for name, x, y in _pairs(n, gen):
         cold = match(x, y, config)
-        cold_ms = _ms(lambda x=x, y=y: match(x, y, config), repeat)
+        cold_ms = _ms(lambda x=x, y=y: match(x, y, config), repeat)  # type: ignore[misc]
         moved = x + 0.002 * torch.randn(x.shape, generator=gen)  # one training step
         warm = match(moved, y, config, warm=cold.state)
-        warm_ms = _ms(lambda m=moved, y=y, s=cold.state: match(m, y, config, warm=s), repeat)
-        dense_ms = _ms(lambda x=x, y=y: match(x, y, dense), 1)
+        warm_ms = _ms(lambda m=moved, y=y, s=cold.state: match(m, y, config, warm=s), repeat)  # type: ignore[misc]
+        dense_ms = _ms(lambda x=x, y=y: match(x, y, dense), 1)  # type: ignore[misc]
         exact = _exact(x, y)
         rows.append(
             f"{name:<22} {cold_ms:>9} {cold.state.iterations:4d} {warm_ms:>9} "
@@ -119,8 +119,8 @@ def _batched_rows(config: SinkhornConfig, repeat: int, gen: torch.Generator) -> 
             float((x - y[i]).norm(dim=1).mean()) / _exact(x, y)
             for x, y, i in zip(xs, ys, index)
         ])
-        batched_ms = _ms(lambda xs=xs, ys=ys: match_batched(xs, ys, config), repeat)
-        loop_ms = _ms(lambda xs=xs, ys=ys: [match(x, y, config) for x, y in zip(xs, ys)], 1)
+        batched_ms = _ms(lambda xs=xs, ys=ys: match_batched(xs, ys, config), repeat)  # type: ignore[misc]
+        loop_ms = _ms(lambda xs=xs, ys=ys: [match(x, y, config) for x, y in zip(xs, ys)], 1)  # type: ignore[misc]
         rows.append(f"{f'{count} x ~{size} points':<22} {batched_ms:>10} {ratio:10.3f} "
                     f"{loop_ms:>10}")
     return rows

@@ -105,23 +105,13 @@ class _Open3DSurface:
         self._centre = 0.5 * (v.min(axis=0) + v.max(axis=0))
         self._scene = o3d.t.geometry.RaycastingScene()
         self._scene.add_triangles(
-            o3d.core.Tensor((v - self._centre).astype(np.float32)),
-            o3d.core.Tensor(np.asarray(faces).astype(np.uint32)),
+            o3d.core.Tensor((v - self._centre).astype(np.float32)),  # type: ignore[call-overload]
+            o3d.core.Tensor(np.asarray(faces).astype(np.uint32)),  # type: ignore[call-overload]
         )
 
     def _query(self, points: np.ndarray):
-        return self._o3d.core.Tensor((np.asarray(points) - self._centre).astype(np.float32))
-
-    def closest(self, points: np.ndarray) -> np.ndarray:
-        """(N, 3) float64: the surface's closest point to each of ``points: (N, 3)``."""
-        return self.closest_with_faces(points)[0]
-
-    def closest_with_faces(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(N, 3) float64 closest surface points of ``points: (N, 3)`` and (N,) int64 the
-        triangle each lies on."""
-        found = self._scene.compute_closest_points(self._query(points))
-        feet = found["points"].numpy().astype(np.float64) + self._centre
-        return feet, found["primitive_ids"].numpy().astype(np.int64)
+        return self._o3d.core.Tensor(  # type: ignore[call-overload]
+            (np.asarray(points) - self._centre).astype(np.float32))
 
     def distance(self, points: np.ndarray) -> np.ndarray:
         """(N,) float64: the distance of each of ``points: (N, 3)`` to the surface."""

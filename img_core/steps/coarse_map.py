@@ -246,13 +246,13 @@ def coarse_mapping(
     noise = (measure_cloud(points) if cloud is None else cloud.check(points)).noise
     n_all = len(points)
     if noise > config.max_noise and config.outlier_factors:
-        share = clean_share(points, r1, reference.faces, config.max_noise,
-                            config.outlier_factors, "coarse", max(config.min_points, MIN_INLIERS))
-        if share is None:
+        inliers = clean_share(points, r1, reference.faces, config.max_noise,
+                              config.outlier_factors, "coarse", max(config.min_points, MIN_INLIERS))
+        if inliers is None:
             log.info("coarse: cloud noise %.3f point spacings > max_noise %.3f and no share of "
                      "it is cleaner; training on all points", noise, config.max_noise)
         else:
-            points = share.points
+            points = inliers.points
     nearest, clouds = split_cloud(points, r1, local.members)
     weight_of = []
     for i in range(len(local)):

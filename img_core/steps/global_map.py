@@ -216,7 +216,7 @@ def _train(
     sched = CosineDecay(opt, config.epochs, config.lr_final)
     warm: SinkhornState | None = None
     losses: list[float] = []
-    best = (float("inf"), None)
+    best: tuple[float, list[torch.Tensor] | None] = (float("inf"), None)
     agreement = 1.0
     early_steps = round(config.early_share * config.epochs) if config.rotate_samples else 0
     for epoch in range(config.epochs):

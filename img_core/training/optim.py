@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable
+from typing import Any
 
 import torch
 
@@ -27,7 +28,7 @@ class Adam:
 
     def __init__(self, params: Iterable[torch.Tensor], lr: float,
                  betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8) -> None:
-        self.param_groups = [{"params": list(params), "lr": float(lr)}]
+        self.param_groups: list[dict[str, Any]] = [{"params": list(params), "lr": float(lr)}]
         self.betas = betas
         self.eps = eps
         self._state: dict[int, tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
@@ -60,7 +61,7 @@ class Adam:
                 out.append(t)
         for params, grads, avgs, sqs, steps in groups.values():
             torch._foreach_add_(steps, 1)
-            torch._fused_adam_(
+            torch._fused_adam_(  # type: ignore[call-overload]
                 params, grads, avgs, sqs, [], steps, amsgrad=False,
                 lr=self.param_groups[0]["lr"], beta1=self.betas[0], beta2=self.betas[1],
                 weight_decay=0.0, eps=self.eps, maximize=False, grad_scale=None, found_inf=None,

@@ -119,8 +119,8 @@ def solve_dense(
         buffer = kernel
         u, v, done = scaling_iterations(
             # Row-vector products: several times faster than bmm with a column vector.
-            lambda w, k=kernel: torch.bmm(w[:, None], k.transpose(1, 2))[:, 0],
-            lambda w, k=kernel: torch.bmm(w[:, None], k)[:, 0],
+            lambda w, k=kernel: torch.bmm(w[:, None], k.transpose(1, 2))[:, 0],  # type: ignore[misc]
+            lambda w, k=kernel: torch.bmm(w[:, None], k)[:, 0],  # type: ignore[misc]
             a, b, config.iterations if last else config.stage_iterations,
             config.tolerance if last else None, config.over_relaxation if last else 1.0,
         )

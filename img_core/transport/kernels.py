@@ -48,7 +48,7 @@ _par = nb.njit(cache=True, error_model="numpy", parallel=True)
 
 def use_threads(count: int) -> None:
     """Run the parallel kernels on ``count`` threads (capped at numba's pool; this thread only)."""
-    nb.set_num_threads(max(1, min(int(count), nb.config.NUMBA_NUM_THREADS)))
+    nb.set_num_threads(max(1, min(int(count), nb.config.NUMBA_NUM_THREADS)))  # type: ignore[attr-defined]
 
 
 @_jit

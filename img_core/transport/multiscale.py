@@ -116,8 +116,8 @@ def _solve_sparse(
         logk = (f[edges.t_col] + g[edges.t_row] - edges.t_cost) / eps
         mat_t = _csr(edges.t_crow, edges.t_col, logk.clamp_(min=-80.0, max=60.0).exp_(), (m, n))
         u, v, done = scaling_iterations(
-            lambda w, k=mat: (k @ w[:, None])[:, 0],
-            lambda w, k=mat_t: (k @ w[:, None])[:, 0],
+            lambda w, k=mat: (k @ w[:, None])[:, 0],  # type: ignore[misc]
+            lambda w, k=mat_t: (k @ w[:, None])[:, 0],  # type: ignore[misc]
             a, b, config.iterations if last else config.stage_iterations,
             config.tolerance if last else None, config.over_relaxation if last else 1.0,
         )
@@ -167,7 +167,7 @@ def cell_centroids(points: torch.Tensor, config: SinkhornConfig) -> tuple[
 def coarse_solve(
     xc: torch.Tensor, yc: torch.Tensor, ax: torch.Tensor, by: torch.Tensor,
     epsilons: list[float], config: SinkhornConfig,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+) -> tuple[torch.Tensor, int, torch.Tensor, torch.Tensor]:
     """Dense Sinkhorn between the cell centroids xc (Cx, 3), yc (Cy, 3) with masses ax, by.
 
     Returns g (Cy,), the iterations, and under the plan at the last epsilon each source cell's
@@ -247,7 +247,7 @@ def _neighbours(
     sinkhorn_kernels.use_threads(torch.get_num_threads())
     pts = host(points, np.float32)
     grid = sinkhorn_kernels.grid(pts)
-    found = [sinkhorn_kernels.knn(pts, *grid, host(q, np.float32), k)
+    found = [sinkhorn_kernels.knn(pts, *grid, host(q, np.float32), k)  # type: ignore[call-arg]
              for q, k in zip(queries, ks) if k > 0]
     return torch.from_numpy(np.concatenate(found, axis=1))
 

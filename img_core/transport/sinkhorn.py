@@ -95,11 +95,12 @@ def match(
             support, edges, reused = None, None, 0
         else:
             reuse = (
-                g0 is not None and isinstance(warm.edges, Edges)
+                g0 is not None and warm is not None and isinstance(warm.edges, Edges)
                 and warm.reused < config.support_reuse
                 and warm.edges.crow.shape[0] == n + 1 and warm.edges.t_crow.shape[0] == m + 1
             )
             if reuse:
+                assert warm is not None and isinstance(warm.edges, Edges) and g0 is not None
                 edges = repriced(warm.edges, xb[0], yb[0])
                 f, g, iterations = sparse_solve(
                     edges, torch.ones(n, device=x.device), torch.full((m,), n / m, device=x.device),

@@ -38,6 +38,7 @@ import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import cast
 
 import numpy as np
 import torch
@@ -222,9 +223,9 @@ def quadric_targets(points: np.ndarray, queries: np.ndarray, cfg: FineConfig,
     bandwidth_scale = cfg.final_bandwidth_scale if final else 1.0
     robust = cfg.final_robust if final else cfg.surface_robust
     tukey = cfg.final_tukey if final else cfg.surface_tukey
-    return project_to_local_quadrics(points, queries, cfg.surface_k, robust=robust,
-                                     bandwidth=None if h is None else h * bandwidth_scale,
-                                     tukey=tukey)
+    return cast(np.ndarray, project_to_local_quadrics(
+        points, queries, cfg.surface_k, robust=robust,
+        bandwidth=None if h is None else h * bandwidth_scale, tukey=tukey))
 
 
 def _match_grouped(xs: list[np.ndarray], ys: list[np.ndarray],
@@ -250,7 +251,8 @@ def _chunks(sizes: np.ndarray, max_rows: int, max_ratio: float = 1.25,
     """Indices grouped by similar size: B * (largest size) <= ``max_rows``, B <= ``max_items``
     and the largest size at most ``max_ratio`` times the smallest, so padding wastes little."""
     order = np.argsort(sizes, kind="stable")
-    groups, cur = [], []
+    groups: list[np.ndarray] = []
+    cur: list[int] = []
     for j in order:
         size = max(int(sizes[j]), 1)
         if cur and ((len(cur) + 1) * size > max_rows
@@ -280,10 +282,10 @@ def _batch(locs: list[_Local], targets: list[np.ndarray], alpha: float, beta: fl
         ins.append(torch.as_tensor(beta * x, dtype=torch.float32))
         outs.append(torch.as_tensor(y, dtype=torch.float32))
         ws.append(torch.as_tensor(w, dtype=torch.float32)[:, None])
-    x, _ = pad_sets(ins)
-    y, _ = pad_sets(outs)
-    w, _ = pad_sets(ws)
-    return FixedTargets(x.to(device), y.to(device), w[..., 0].to(device))
+    x_in, _ = pad_sets(ins)
+    y_out, _ = pad_sets(outs)
+    w_pad, _ = pad_sets(ws)
+    return FixedTargets(x_in.to(device), y_out.to(device), w_pad[..., 0].to(device))
 
 
 def _outputs(model: BatchedMLP, locs: list[_Local], beta: float, gain: float | None,
