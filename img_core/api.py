@@ -104,11 +104,9 @@ def cpu_has_amx() -> bool:
 def resolve_precision(precision: str, device: torch.device) -> torch.dtype | None:
     """The hidden layers' training dtype for ``precision`` on ``device`` (None: float32).
 
-    ``auto`` picks bfloat16 only where it was measured to pay: a CPU with AMX tiles. On the 2-core
-    Xeon (AMX-bf16) one training step of the MLP took, float32 -> bfloat16 hidden layers:
-    global (1 MLP, 2,500 samples) 28 -> 9 ms, coarse (32 MLPs x 250) 126 -> 63 ms. Without
-    AMX (bfloat16 matmuls without hardware support) and on CUDA it was not measured, so
-    ``auto`` keeps float32 there; ``bfloat16`` forces it anywhere.
+    ``auto`` picks bfloat16 only where it was measured to pay, a CPU with AMX tiles (training
+    steps two to three times faster; docs/benchmark-history.md); elsewhere it keeps float32, and
+    ``bfloat16`` forces it anywhere.
     """
     if precision not in PRECISIONS:
         raise InputError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
@@ -165,7 +163,7 @@ def generate(
     """Deform ``reference`` (default: 2,562-vertex icosphere) onto ``points`` (N, 3).
 
     Returns the mesh after each requested stage, in the units and frame of ``points``. The same
-    seed on the same machine and device gives the same mesh.
+    seed on the same hardware, thread count and device gives the same mesh.
     """
     cfg = config or ImgConfig()
     names = check_stages(stages)
@@ -186,11 +184,9 @@ def generate(
         # No step follows the last one's fill to untangle it, so where it tangles the mesh
         # beyond both the step's output and its input (``start``; None: the sphere, which has
         # none) it is held back around the pairs it adds (``untangle``: the count ends at most
-        # the unfilled output's) rather than undone. Undone whole, the unseen bottom sagged:
-        # iPhone scan at 36,002 vertices, seed 0 at 4b4132e, 1.295 mm instead of 1.231; seed 3
-        # earlier, 1.441 instead of 1.238. Holding back earlier fills too lost more than it
-        # saved: seed 3's global fill at 2,562 vertices added some, and without it the fine
-        # mesh ended at 1.516 mm, not 1.288.
+        # the unfilled output's) rather than undone: undone whole, the unseen bottom of the
+        # iPhone scan sagged. Earlier fills are not held back: that lost more than it saved
+        # (docs/benchmark-history.md, "api.generate: the last fill").
         # Returns the mesh, the vertices filled, the hole triangles and, where it was counted
         # here, {"self_intersections": n} of the mesh returned (callers need not count again).
         if last and fill.filled.size:

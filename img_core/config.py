@@ -35,10 +35,9 @@ class ImgConfig:
     """Angular radius (rad) of the 32 coarse local meshes."""
     precision: str = "auto"
     """Arithmetic of the MLPs' hidden layers in training steps: ``float32``, ``bfloat16``, or
-    ``auto`` (bfloat16 on a CPU with AMX tiles, float32 otherwise). Parameters, optimiser state,
-    the last layer and every evaluation that produces a mesh stay float32. On the 2-core AMX
-    CPU bfloat16 made one 2,562-vertex mesh of the box 1.7x faster (63 -> 37 s) at the same PM
-    distance; see :func:`img_core.api.resolve_precision`."""
+    ``auto`` (bfloat16 on a CPU with AMX tiles, float32 otherwise; see
+    :func:`img_core.api.resolve_precision`). Parameters, optimiser state, the last layer and
+    every evaluation that produces a mesh stay float32."""
 
 
 def scaled_epochs(config: ImgConfig, factor: float) -> ImgConfig:

@@ -26,7 +26,7 @@ import numpy as np
 from img_core.geometry import metrics
 from img_core.geometry.mesh_ops import mesh_edges
 from img_core.steps.fine.config import FineConfig
-from img_core.steps.fine.stage import quadric_targets
+from img_core.steps.fine.finish import quadric_targets
 
 
 @dataclass(frozen=True)

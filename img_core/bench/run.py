@@ -16,6 +16,9 @@ Cost: every (shape, condition, reference size) is S full iMG runs. Experiment 2 
 cells x 3 shapes per reference size; use --ref-vertices 2562 and fewer seeds on a CPU. Long runs
 can be split: ``--first-seed 3 --seeds 2 --json b.json`` adds seeds 3-4 to an earlier ``a.json``,
 and ``--load a.json b.json`` prints the merged tables without running anything it already has.
+
+Over 400 lines: the one command, its runner and the four experiments' tables, which share the
+runner's cache and its formatting helpers; outside the library, imported by nothing in it.
 """
 
 from __future__ import annotations

@@ -3,8 +3,7 @@
 A turntable scan has no points where the object stood on the table. The mapping steps only see
 points, so there the mesh goes wherever its neighbours drag it: balanced Sinkhorn matching pulls
 the sphere's samples onto the hole's rim and the few triangles left spanning it sag into the
-object. On the authors' iPhone box scan (no points on most of the bottom face) the fine mesh
-dented up to 10 mm into the cube there.
+object (on the authors' iPhone box scan the fine mesh dented by centimetres into the cube).
 
 A hole is a connected set of triangles whose centroids lie farther than ``support`` median point
 spacings from every point. It is filled only when it looks like what a table leaves: wide
@@ -12,16 +11,11 @@ spacings from every point. It is filled only when it looks like what a table lea
 object there). Width and flatness are judged on its rim, the supported vertices of its
 triangles. The vertices in a filled hole that no point supports are replaced by the harmonic
 interpolation of all the others (the uniform graph Laplacian is zero at the unknowns), the
-flattest surface spanning the rim.
+flattest surface spanning the rim; it measured closer than the biharmonic one.
 
-Left alone: a mesh bridging a concavity of the object (the clean bunny's mesh webs over two such
-gaps, rim flatness 0.21 and 0.25; a membrane there put its unsupported vertices 8.2 mm off the
-truth instead of 5.8), and a hole the mesh bulges out of (a missing cap of a round object, whose
-rim is flat too), where the mapping's surface continues the curvature around it.
-
-Measured on the iPhone box scan, fine mesh of seed 0, PM against the cube in mm: 1.560 unfilled;
-harmonic 1.358 at 1.5 spacings, 1.348 at 1, 1.374 at 2, 1.423 at 3; biharmonic (bi-Laplacian,
-continues the rim's curvature) 1.408 at 1.5. The bottom hole's rim flatness: 0.04.
+Left alone: a mesh bridging a concavity of the object (its rim is not flat), and a hole the mesh
+bulges out of (a missing cap of a round object, whose rim is flat too), where the mapping's
+surface continues the curvature around it. Measurements: docs/benchmark-history.md.
 """
 
 from __future__ import annotations
@@ -60,12 +54,9 @@ class HoleConfig:
     vertices (principal axes) is below this: 0.04 for the box scan's bottom, 0.21-0.25 for the
     webs of the clean bunny's mesh."""
     free_radius: float = 0.5
-    """In a hole that is filled, the vertices of its triangles and their neighbours are filled
-    in too when no point lies within this many spacings (the unsupported ones always are): the
-    mesh around a hole sags with it while points still lie within ``support``. iPhone box scan,
-    global mapping at 2,562 vertices, seeds 0 / 1 / 4, PM in mm: 1.382 / 1.418 / 1.610 with the
-    unsupported vertices alone (1.5 spacings), 1.331 / 1.307 / 1.377 at 0.5 spacings; the bottom
-    face's truth vertices 2.36 / 2.85 / 5.22 -> 1.72 / 1.65 / 2.52 mm from the mesh."""
+    """In a filled hole, the vertices of its triangles and their neighbours are filled too when
+    no point lies within this many spacings (the unsupported ones always are): the mesh around
+    a hole sags with it while points still lie within ``support``."""
 
 
 @dataclass(frozen=True)

@@ -2,9 +2,8 @@
 
 Coarse mapping (against R1) and fine mapping (against R2) both train on these when the cloud
 reads noisier than their ``max_noise``. A mesh fitted to a noisy cloud lies among the points,
-so the points it leaves far away are the moved ones: on Max Planck with noise 40 % / 3 mm the
-points within 2 robust stds of R2 are 1,921 of 2,500 (76 % of them unmoved, against 60 % in
-the cloud) and their noise falls from 0.40 to 0.14 point spacings.
+so the points it leaves far away are the moved ones: the points within a few robust stds of the
+mesh are mostly unmoved, and their noise reads a fraction of the cloud's.
 
 Sparse noise, a share of points moved off a surface the others lie on exactly, reads low by that
 median-based measure. :func:`isolated_outliers` finds its points one by one instead: each stands
@@ -103,10 +102,8 @@ def isolated_outliers(points: np.ndarray, vertices: np.ndarray, faces: np.ndarra
     ones stands out alone. A point is flagged when its difference exceeds ``factor`` times both
     the cloud's robust std of the differences (1.4826 x their median) and its neighbourhood's
     robust std of the offsets (floored at a quarter of the former, since on an exact plane the
-    unmoved neighbours' spread is 0). Against the coarse meshes of the benchmark (seed 0) at
-    factor 4: 22-26 of the 2,500 points of each clean shape, 353 of the box with noise 20 % / 3
-    mm (343 of them moved), 169 of Max Planck with 20 % / 1 mm (158 moved). ``floor``: the
-    least the cloud's robust std may be, in the points' units (0: none).
+    unmoved neighbours' spread is 0). ``floor``: the least the cloud's robust std may be, in the
+    points' units (0: none).
     """
     return isolated_rounds(points, vertices, faces, factor, 0.0, 1, 0, k, floor)
 
@@ -149,10 +146,9 @@ def isolated_rounds(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
     least ``min_kept``; the first that does not ends the search (a clean cloud's few flagged
     points are where the mesh bends sharply, not noise). With many moved points, those that
     stand off least hide among each other in the first round and stand out once the farthest
-    are gone: the box with 40 % of its points moved by 3 mm (seed 0, its coarse mesh) loses
-    312 points in one round and 421 in three. A round whose flagged points are
-    :func:`one_sided` (more than ``max_side_share`` of them on one side of the mesh; 1: no
-    check) found the mesh's own bias, not noise, and ends the search too.
+    are gone. A round whose flagged points are :func:`one_sided` (more than ``max_side_share``
+    of them on one side of the mesh; 1: no check) found the mesh's own bias, not noise, and
+    ends the search too.
     """
     p = np.asarray(points, np.float64)
     left_out = np.zeros(len(p), bool)

@@ -54,10 +54,9 @@ def overlapping_boxes(lo: np.ndarray, hi: np.ndarray,
     Overlapping boxes have centres closer than the sum of their half-diagonals. The boxes are
     binned by half-diagonal into levels that differ by 2x, and each pair of levels is one
     fixed-radius search (the two levels' largest half-diagonals), so a few stretched triangles
-    do not widen the search for all. On the iPhone scan's coarse mesh (36,002 vertices, the
-    99th-percentile half-diagonal 3.4x the median) one search at twice the 99th percentile gave
-    10.8 M candidates for 0.47 M overlaps. With ``queries`` (Q,) only the pairs that hold one
-    of those boxes are returned.
+    do not widen the search for all (one search at a high percentile gave over 20 times as
+    many candidates as overlaps on a real scan's mesh). With ``queries`` (Q,) only the pairs
+    that hold one of those boxes are returned.
     """
     centre, radius = 0.5 * (lo + hi), 0.5 * np.linalg.norm(hi - lo, axis=1)
     level = _size_levels(radius)

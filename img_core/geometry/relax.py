@@ -3,30 +3,17 @@ keeping the surface where it is.
 
 Each local MLP of coarse mapping fits its fixed correspondences point by point. The part of
 that fit across the surface (which sample went to which point) is scatter: it moves no vertex
-closer to the object, but on a fine mesh it bunches vertices and folds triangles (the box at
-36,002 vertices: 300 self-intersecting pairs after coarse mapping, none before it). The
-relaxation smooths the tangential part of each vertex's displacement from the step's input
-mesh ``rest`` over the edge graph (uniform Laplacian), then puts the vertex back on the step's
-output surface (closest point), so only the layout changes, not the shape.
+closer to the object, but on a fine mesh it bunches vertices and folds triangles (hundreds of
+self-intersecting pairs on the box at 36,002 vertices). The relaxation smooths the tangential
+part of each vertex's displacement from the step's input mesh ``rest`` over the edge graph
+(uniform Laplacian), then puts the vertex back on the step's output surface (closest point), so
+only the layout changes, not the shape.
 
 Relative to ``rest`` and not to a uniform layout: a mesh stretched over a part the cloud lacks
 (the bunny's deep concavity) keeps its few vertices there instead of drawing more onto the web.
-
-Measured at 36,002 vertices from one R1 per shape (seed 0), coarse mapping of 200 + 120 steps,
-PM in mm of R2 / R3 (after fine mapping) and self-intersections of R3:
-
-| relaxation | box | box vs its cloud's cube | Max Planck | bunny |
-|---|---|---|---|---|
-| none | 0.166 / 0.135, 698 | 0.102 / 0.033 | 0.142 / 0.075, 985 | 0.242 / 0.132, 1,288 |
-| 20 iterations | 0.164 / 0.131, 29 | 0.099 / 0.029 | 0.146 / 0.072, 69 | 0.258 / 0.131, 368 |
-| 50 iterations | 0.163 / 0.130, 0 | 0.098 / 0.028 | 0.146 / 0.072, 26 | 0.260 / 0.133, 290 |
-| 50, uniform layout | 0.162 / 0.130, 0 | 0.096 / 0.027 | 0.146 / 0.072, 22 | 0.285 / 0.148, 857 |
-
-The bunny's R2 gets farther from the truth (its vertices 0.214 -> 0.237 mm at 50 iterations):
-there the coarse fit's moves across the surface are signal, into the concavity, and 1.5 % of
-the vertices slide back by about 3 mm; capping each vertex's travel at half an edge did not
-stop it. 20 iterations is the default: through the whole pipeline at 50 the iPhone box scan's
-seed 1 ended at 1.343 mm instead of 1.320.
+Where the coarse fit's moves across the surface are signal (into a concavity) the relaxation
+undoes some of them, so it runs few iterations (``CoarseConfig.relax_iterations``). The
+measurements: docs/benchmark-history.md.
 """
 
 from __future__ import annotations

@@ -28,10 +28,8 @@ class CoarseConfig:
     """Hyperparameters of coarse local mapping."""
 
     beta: float = 5.0
-    """beta_2: enlargement of each local mesh (about its centroid) before sampling MLP inputs.
-
-    5 as in the authors' demo for clean clouds; measured on the bunny at 2,562 vertices after
-    global mapping at PM 0.71 mm: coarse PM 0.50 mm at 5 against 0.64 mm at 1."""
+    """beta_2: enlargement of each local mesh (about its centroid) before sampling MLP inputs;
+    5 as in the authors' demo for clean clouds, and clearly better than 1 on the bunny."""
     epochs: int = 100
     """Training steps (targets: the local cloud)."""
     refine_epochs: int = 0
@@ -41,13 +39,7 @@ class CoarseConfig:
     The fused target of a point averages the outputs of every input matched to it: the
     closest-point feet land on the point, the one-to-one matched samples scattered along the
     surface around it, so the average sits off the point and retraining pulls R2 off the cloud.
-    Seed 0, from the same R1s, PM in mm of R2 / R3 (closest_point_share 0.5): at 36,002 vertices
-    200 + 120 steps gave rabbit 0.235 / 0.135, box 0.152 / 0.128, Max Planck 0.143 / 0.071;
-    200 + 0 gave 0.162 / 0.122, 0.132 / 0.126, 0.096 / 0.067, and the stage took 21 s instead of
-    31. Rabbit, R2 / R3: the second pass with the cloud as its targets 0.175 / 0.126; with the
-    feet's targets kept at the cloud 0.183 / 0.129; 320 + 0 steps 0.158 / 0.121 with 823
-    self-intersections (596 at 200 + 0). The fine stage dropped its second pass for the same
-    reason (``FineConfig.epochs_second``)."""
+    The fine stage dropped its second pass for the same reason (``FineConfig.epochs_second``)."""
     lr: float = 1e-3
     """Adam learning rate at the start of each pass."""
     lr_final: float = 1e-4
@@ -58,27 +50,19 @@ class CoarseConfig:
     """Local clouds with fewer points leave their local mesh where global mapping put it."""
     keep_better: bool = True
     """Return R1 unchanged when R2 is no closer to the cloud than R1 (mean point-to-triangle
-    distance of the cloud's points; no ground truth). On the sample recording's fused cloud
-    (``make demo``) R2 was farther from it than R1: 0.44 against 0.34 mm, with 87 new
-    self-intersections. It does not fire on the iPhone box scan, where R2 fits the scan's
-    points better but the cube worse (1.56 against 1.41 mm)."""
+    distance of the cloud's points; no ground truth): a guard for fused real scans, where
+    coarse mapping can follow the fusion's noise."""
     dense_vertices: int = 10_000
-    """Reference meshes with at least this many vertices train ``dense_factor``
-    times longer: a dense mesh holds the detail of the longer fit once the relaxation
-    (``relax_iterations``) has undone the folds it brings. Box at 36,002 vertices, one R1
-    (seed 0), PM in mm against the cube its cloud lies on, R2 / R3: 100 + 60 steps 0.126 /
-    0.031; 200 + 120 steps 0.102 / 0.033 with 698 self-intersections in R3 (217 before), and
-    relaxed 0.099 / 0.029 with 29. At 2,562 vertices (relaxed 3 iterations) the longer fit left
-    R3 no better (box 0.142 -> 0.144, bunny 0.194 -> 0.204, Max Planck 0.117 -> 0.114) for 10 s
-    more, so it stays short there."""
+    """Reference meshes with at least this many vertices train ``dense_factor`` times longer:
+    a dense mesh holds the detail of the longer fit once the relaxation (``relax_iterations``)
+    has undone the folds it brings; at 2,562 vertices the longer fit gained nothing."""
     dense_factor: float = 2.0
     """Step multiplier of the training (both passes, with a second) on dense reference meshes
     (see ``dense_vertices``)."""
     relax_iterations: int = 20
-    """Tangential relaxation of R2 (:mod:`img_core.geometry.relax`, where it is measured) at 36,002
-    vertices, scaled with the vertex count (1 at 2,562) so that it reaches as far across the
-    surface at every resolution; 0: none. At 2,562 vertices 50 iterations moved the vertices
-    far enough to cut corners (Max Planck R2 0.204 -> 0.224 mm)."""
+    """Tangential relaxation of R2 (:mod:`img_core.geometry.relax`) at 36,002 vertices, scaled
+    with the vertex count (1 at 2,562) so that it reaches as far across the surface at every
+    resolution; 0: none. More iterations cut corners on coarse meshes."""
     relax_step: float = 0.5
     """Fraction of the tangential Laplacian move taken per relaxation iteration, in (0, 1]."""
     closest_point_share: float = 0.7
@@ -88,46 +72,22 @@ class CoarseConfig:
     A closest-point pair is a point of the local cloud and its closest point on R1: the MLP maps
     that foot (input) onto the point (target). A one-to-one matching between the samples and an
     independent set of points scatters along the surface by about a point spacing, so most of
-    each sample's pull is tangential noise that the fit averages out, and R2 stays off the cloud
-    (bunny at 36,002 vertices: its points lay 0.24 mm from R2 on average, 2.3 mm spacing). A
-    closest-point pair pulls only across the surface. The samples stay in the loss because feet
-    exist only where points are: alone (share 1) they left R2's unsupported parts to the MLPs'
-    extrapolation (bunny coarse PM 0.247 -> 0.272 mm, with the second pass). Without the second
-    pass (``refine_epochs``), seed 0 at 36,002 vertices, PM in mm of R2 / R3 at share 0.5 /
-    0.7 / 0.85: rabbit 0.162 / 0.122, 0.135 / 0.116, 0.135 / 0.115; box 0.132 / 0.126,
-    0.138 / 0.125, 0.137 / 0.124; Max Planck 0.096 / 0.067, 0.078 / 0.064, 0.078 / 0.065. At
-    2,562 vertices, share 0.5 with the second pass against 0.7 without: rabbit 0.310 / 0.200 ->
-    0.212 / 0.171, box 0.182 / 0.146 -> 0.160 / 0.139, Max Planck 0.176 / 0.106 -> 0.126 /
-    0.104. The pairs add one training pair per point to every step (see ``sample_ratio``)."""
+    each sample's pull is tangential noise and R2 stays off the cloud; a closest-point pair
+    pulls only across the surface. The samples stay in the loss because feet exist only where
+    points are: alone (share 1) they leave R2's unsupported parts to the MLPs' extrapolation.
+    The pairs add one training pair per point to every step (see ``sample_ratio``)."""
     sample_ratio: float = 1.0
     """Lloyd samples drawn on each local mesh per point of its local cloud (the paper: 1, as
-    many samples as points), at least ``min_points``. With the closest-point pairs
-    (``closest_point_share``) every point already gives one training pair, so each step trains
-    on (1 + this) pairs per point. 0.5 trains on 3/4 of the rows (the rabbit's coarse stage from
-    one R1, runs alternated on the AMD machine: 39 / 49 s -> 33 / 27 s) and was as close on
-    clean clouds but farther on noisy ones, so the paper's 1 stays. Seed 0, 2,562 vertices, PM
-    in mm, coarse / fine, 1 -> 0.5: rabbit 0.186 / 0.156 -> 0.183 / 0.155, Max Planck 0.117 /
-    0.098 -> 0.117 / 0.098, box 0.152 / 0.135 -> 0.152 / 0.134, iPhone scan 1.221 / 1.243 ->
-    1.207 / 1.200; noise 40 % / 3 mm: rabbit 0.397 / 0.345 -> 0.405 / 0.357, Max Planck 0.304 /
-    0.249 -> 0.309 / 0.257, box 0.326 / 0.365 -> 0.336 / 0.373, the authors' noised box 0.238 /
-    0.291 -> 0.249 / 0.296."""
+    many samples as points), at least ``min_points``. Each step trains on (1 + this) pairs per
+    point with the closest-point pairs; 0.5 was faster and as close on clean clouds but farther
+    on noisy ones, so the paper's 1 stays."""
     max_noise: float = 0.25
     """Coarse mapping trains on all points only when the cloud's noise
-    (:func:`~img_core.geometry.cloud.noise_spacings`) is at
-    most this many point spacings; above it, on
-    the points near R1 (``outlier_factors``), as fine mapping does near R2
-    (``FineConfig.max_noise``). inf: always on all points. The clean benchmark shapes read
-    0.00-0.12, the iPhone box scan 0.05, so they are untouched. On all points the local MLPs
-    followed the moved points of the paper's noisier clouds (R2 farther from the truth than R1
-    in 11 of its 27 noisy cells). The 13 cells that read above 0.25 (seed 0, 2,562 vertices),
-    PM in mm of R2 / R3, all points -> inliers: rabbit 40 % / 5 mm 0.522 / 0.412 -> 0.374 /
-    0.347, 60 % / 5 mm 0.893 / 0.893 -> 0.683 / 0.630; Max Planck 40 % / 3 mm 0.304 / 0.249 ->
-    0.228 / 0.216, 60 % / 5 mm 0.908 / 0.908 -> 0.561 / 0.494; box 60 % / 5 mm 0.812 / 0.742 ->
-    0.575 / 0.588. R2 got closer in all 13, R3 in 11 (rabbit 20 % / 5 mm 0.252 -> 0.259, Max
-    Planck 20 % / 5 mm level at 0.165). Where it loses: 1,500 points of the bumpy ellipsoid of
-    ``tests/img_core/test_global_coarse.py``, 60 % moved by up to 0.06 (reading 0.55), R1 0.018
-    from the truth: R2 0.0039 from it on all points, 0.0053 on the inliers; with 700 points
-    moved by up to 0.12 (0.70) the inliers win, 0.0049 against 0.0103."""
+    (:attr:`~img_core.geometry.cloud.CloudFacts.noise`) is at most this many point spacings;
+    above it, on the points near R1 (``outlier_factors``), as fine mapping does near R2
+    (``FineConfig.max_noise``). inf: always on all points. The clean benchmark shapes and the
+    iPhone box scan read well below it; on the paper's noisier clouds the local MLPs otherwise
+    follow the moved points."""
     outlier_factors: tuple[float, ...] = (2.0, 1.5, 1.0, 0.75, 0.5)
     """Robust-std factors of the points' distance to R1 tried in turn on a cloud noisier than
     ``max_noise`` (:func:`~img_core.geometry.inliers.clean_share`); the first whose inliers

@@ -25,18 +25,12 @@ class GlobalConfig:
     """Hyperparameters of global mapping."""
 
     beta: float = 5.0
-    """beta_1: radius of the sphere the training samples lie on (the cloud is inside radius 1).
-
-    5 as in the authors' demo for clean clouds; measured on the bunny (300 steps): PM 0.86 mm
-    at 5 against 1.47 mm at 2."""
+    """beta_1: radius of the sphere the training samples lie on (the cloud is inside radius 1);
+    5 as in the authors' demo for clean clouds, clearly better than 2 on the bunny."""
     epochs: int = 800
-    """Training steps; the Sinkhorn matching is solved again after every step.
-
-    800 (the authors' demo uses 600), affordable since the bfloat16 training steps: R1's PM
-    distance at 36,002 vertices, seeds 0 and 1, 400 -> 600 -> 800 steps: box 0.35 / 0.47 ->
-    0.32 / 0.35 -> 0.24 / 0.27 mm, Max Planck 0.45 / 0.37 -> 0.25 / 0.32 -> 0.22 / 0.21, rabbit
-    0.48 / 0.52 -> 0.49 / 0.38 -> 0.30 / 0.37 (paper: 0.39 / 0.48 / 0.39), measured with fixed
-    samples. 800 rotated steps take about 74 s on the AMD machine (57 s fixed)."""
+    """Training steps; the Sinkhorn matching is solved again after every step. 800 (the
+    authors' demo: 600): R1 kept improving up to 800 at 36,002 vertices, and the bfloat16 steps
+    make them affordable."""
     lr: float = 1e-3
     """Adam learning rate."""
     lr_final: float = 1e-4
@@ -56,32 +50,15 @@ class GlobalConfig:
     """Sphere samples of the ellipsoid fit."""
     rotate_samples: bool = True
     """Turn the |Pi| Fibonacci samples by a fresh uniformly random rotation before every step,
-    and solve each step's matching cold. False: the same samples at every step, as in the
-    paper, with warm-started matchings.
-
-    With fixed samples f1 is fitted at 2,500 points of the sphere only, and a 36,002-vertex R1
-    has 14 vertices per sample: between two samples matched to different ears nothing holds f1
-    on the surface, and R1 spans the gap. Bunny, seed 0, R1 at 36,002 vertices (AMD machine):
-    fixed 0.341 mm, 1,120 vertices more than 1 mm from the truth (70 of the 2,500 samples) and
-    186 more than 3 mm; 1,600 fixed steps instead of 800: 0.235, 441 and 174, the webs stay;
-    rotated: 0.266, 369 and 85. The potentials of a warm start belong to the previous step's
-    samples, another set once rotated: reusing the target potential (support rebuilt) gave
-    0.428 mm, rotations of at most 0.07 rad with the usual warm start 0.440. Cold matchings
-    alone, fixed samples: 0.287, with 185 vertices more than 3 mm off. They cost about 20 ms
-    a step (global mapping 57 -> 74 s on the AMD machine). See docs/benchmark-history.md for the
-    whole pipeline."""
+    and solve each step's matching cold (a warm start's potentials belong to the previous
+    samples). False: the paper's fixed samples with warm-started matchings, which fit f1 at
+    those samples only, so that a dense R1 spans the gaps between samples matched to different
+    parts of the cloud (the webs between the bunny's ears). Figures: docs/benchmark-history.md."""
     early_share: float = 0.5
     """Share of the steps, from the first, that train on ``early_samples`` x |Pi| rotated
-    sphere samples instead of |Pi| (with ``rotate_samples`` only); 0: every step on |Pi|.
-
-    The early steps set the shape's layout, which fewer samples fit as well; the last steps,
-    on all |Pi|, fit the detail, and only they compete for the kept best state. A step on
-    1,250 samples (matched against all 2,500 points) takes about half the time of one on
-    2,500, so global mapping takes about a quarter less: 58-73 -> 46-52 s, alternated in one
-    of the AMD machine's slow hours. Seeds 0-4 (box and Max Planck 0-2), 2,562 V, fine PM in
-    mm, 0 -> 0.5: rabbit 0.159 ± 0.003 -> 0.156 ± 0.003, Max Planck 0.098 -> 0.099, box
-    0.135 -> 0.137 (coarse 0.153 -> 0.158), iPhone scan 1.200 -> 1.205; R1 0.300 -> 0.302 on
-    the rabbit. See docs/benchmark-history.md."""
+    sphere samples instead of |Pi| (with ``rotate_samples`` only); 0: every step on |Pi|. The
+    early steps set the shape's layout, which fewer samples fit as well; the last steps, on all
+    |Pi|, fit the detail. Global mapping takes about a quarter less at the same accuracy."""
     early_samples: float = 0.5
     """Sphere samples of the early steps as a share of |Pi|, in (0, 1] (see ``early_share``)."""
 

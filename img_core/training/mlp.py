@@ -119,10 +119,9 @@ _MIN_COLUMNS = 16
 def _narrow_layer(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """b + x w for the 3-wide output layer, on a CPU through zero columns up to 16.
 
-    A CPU GEMM with 3 output columns runs far below the BLAS's speed: on the 2-core AMD machine,
-    (2,500 x 512) @ (512 x 3) took 1.16 ms forward and 2.25 ms for the weight gradient, padded
-    to 16 columns 0.36 and 0.59 ms. The zero columns' outputs are dropped, so the loss and
-    every gradient of ``w`` and ``b`` are those of the 3-column layer.
+    A CPU GEMM with 3 output columns runs far below the BLAS's speed, padded to 16 columns it
+    runs several times faster. The zero columns' outputs are dropped, so the loss and every
+    gradient of ``w`` and ``b`` are those of the 3-column layer.
     """
     extra = _MIN_COLUMNS - w.shape[-1]
     if extra <= 0 or x.device.type != "cpu":

@@ -1,13 +1,12 @@
 """Adam and its cosine learning-rate decay for every stage's training, without ``torch.optim``.
 
 The first use of ``torch.optim`` in a process imports ``torch._dynamo`` (its optimisers and
-schedulers are wrapped for the compiler): 1.9 s on the 2-core AMD machine, part of global
-mapping's time in every ``img-capture`` run. :class:`Adam` calls the same fused kernel that
-``torch.optim.Adam(fused=True)`` calls, with the same state and the same arguments, and
-:class:`CosineDecay` reproduces ``CosineAnnealingLR``'s recursive update in the same float64
-order, so a seed gives the same mesh bit for bit (``tests/img_core/test_optim.py``). Where
-torch has no fused kernel (an old build, a device without one) :func:`adam` returns
-``torch.optim.Adam``, which the schedule drives the same way.
+schedulers are wrapped for the compiler), seconds of every ``img-capture`` run. :class:`Adam`
+calls the same fused kernel that ``torch.optim.Adam(fused=True)`` calls, with the same state and
+the same arguments, and :class:`CosineDecay` reproduces ``CosineAnnealingLR``'s recursive update
+in the same float64 order, so a seed gives the same mesh bit for bit
+(``tests/img_core/test_optim.py``). Where torch has no fused kernel (an old build, a device
+without one) :func:`adam` returns ``torch.optim.Adam``, which the schedule drives the same way.
 """
 
 from __future__ import annotations
@@ -93,9 +92,8 @@ class CosineDecay:
 def adam(params: Iterable[torch.Tensor], lr: float):
     """:class:`Adam` where torch has its fused kernel, else ``torch.optim.Adam``.
 
-    The fused update is 6x (32 coarse MLPs, 14 M parameters: 52 -> 8.6 ms) to 9x (200 fine
-    MLPs: 459 -> 52 ms) faster than torch's default multi-tensor one on the 2-core CPU; it is
-    the same update.
+    The fused update is several times faster than torch's default multi-tensor one for many
+    small MLPs; it is the same update.
     """
     params = list(params)
     if hasattr(torch, "_fused_adam_") and all(

@@ -1,13 +1,11 @@
 """Process settings that make CPU training faster: glibc's allocator keeps freed tensors.
 
-A training step allocates its activations and gradients afresh: (32, 388, 512) float32 buffers
-of 25 MB in coarse mapping, 5 MB in global mapping. glibc serves blocks above its mmap
-threshold with fresh ``mmap`` pages and returns them to the kernel when freed, and trims the
-top of its heap whenever more than twice that threshold lies free there, so each step touches
-new zero pages: one page fault per 4 KiB written. On the 2-core AMD machine the ReLU backward
-of a coarse step (four writes of 25 MB) took 10 ms a call instead of 1.9-5, and the batched
-matmuls 21-23 ms instead of 16-18. :func:`retain_freed_memory` raises both thresholds so that
-freed blocks are reused in place; measured in docs/benchmark-history.md.
+A training step allocates its activations and gradients afresh (tens of MB in coarse mapping).
+glibc serves blocks above its mmap threshold with fresh ``mmap`` pages and returns them to the
+kernel when freed, and trims the top of its heap whenever more than twice that threshold lies
+free there, so each step touches new zero pages: one page fault per 4 KiB written.
+:func:`retain_freed_memory` raises both thresholds so that freed blocks are reused in place;
+measured in docs/benchmark-history.md.
 
 It changes only where memory comes from, never a value: the same seed gives the same mesh.
 The cost is that the process keeps up to ``trim_threshold`` of freed memory mapped.

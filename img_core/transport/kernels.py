@@ -1,29 +1,22 @@
 """Compiled CPU kernels of the multiscale Sinkhorn match: cells, coarse solve, neighbours,
 support, sparse iterations, assignment.
 
-``transport.sinkhorn`` runs a large problem (global mapping's 2,500 x 2,500 at every step) on a
-sparse support of ~35k pairs. In torch each of the solve's ~25 iterations and the assignment's
-rounds are a dozen small tensor operations, and their dispatch dominated: on the 2-core AMD
-CPU a cold match took 48-52 ms (k-NN by scipy 14, support 6, sparse iterations 14, one-to-one
-fix-up 8). These numba kernels do the same arithmetic as loops over the CSR arrays (float32,
-the same clamps, stopping rule and over-relaxation safeguard, the same tie-breaking), so they
-return the same support and assignment and potentials equal to rounding; the k nearest
-neighbours come from an exact grid search. The match then took 23-24 ms (k-NN 9, support 1.7,
-iterations 4.5, fix-up 0.5; the coarse dense solve, 4.7 ms, stays torch). The k-NN queries, the
-kernel's exponentials and its products with a vector run on torch's thread count (numba
-``prange``; K^T u as the transpose's rows, which list each target's sources in the order the
-serial scatter added them, so the sums are the same): a global step's match went from 23 to
-16-21 ms on the 2-core machine, with the same mesh (the threaded iterations gained little).
-Then the coarse dense solve between cell centroids (~300 x 300, ~19 iterations: 4.8-6.4 ms of
-torch operations, 1.4-1.6 ms here), the cells themselves (0.35 -> 0.2 ms) and every kernel
-exponential moved here, the exponentials from numba's scalar libm call (3.5 ns a value) to a
-vectorised polynomial (1 ns, within 2 ulp): the match took 13.7-14.6 ms against 17.3-19.2 ms.
-The over-relaxed iterations' powers new^w old^(1 - w) then went the same way (exp of a
-vectorised log: 14 us for 2,500 values against 31-33 us of scalar powf on two threads, 90 on
-one; 26 calls a match, so about 0.45 ms of it).
-From there on the kernels agree with the torch path to float32 rounding, not bit for bit.
-They run on CPU tensors' numpy views; CUDA problems keep the torch code. The first call in a
-fresh checkout compiles them (a few seconds, cached beside this file).
+:mod:`img_core.transport.multiscale` runs a large problem (global mapping's whole cloud at every
+step) on a sparse support of tens of thousands of pairs. In torch each of the solve's iterations
+and the assignment's rounds are a dozen small tensor operations, whose dispatch dominated. These
+numba kernels do the same arithmetic as loops over the CSR arrays (float32, the same clamps,
+stopping rule and over-relaxation safeguard, the same tie-breaking); the k nearest neighbours
+come from an exact grid search; the exponentials are a vectorised polynomial (within 2 ulp) and
+the over-relaxed powers exp of a vectorised log, so the kernels agree with the torch path to
+float32 rounding, not bit for bit. The k-NN queries, the kernel's exponentials and its products
+with a vector run on torch's thread count (numba ``prange``; K^T u as the transpose's rows, in
+the order the serial scatter added them, so the sums are the same). They run on CPU tensors'
+numpy views; CUDA problems keep the torch code. The first call in a fresh checkout compiles them
+(a few seconds, cached beside this file). The timings behind each step:
+docs/benchmark-history.md, "Sinkhorn".
+
+Over 400 lines: one kernel per stage of one algorithm, which share their array layout and
+helpers; split, each file would import the others' private loops.
 """
 
 from __future__ import annotations
@@ -56,8 +49,8 @@ def grid(points: np.ndarray, factor: float = 1.5) -> tuple:
     """Uniform grid over ``points`` (P, 3) float32 for :func:`knn`: lower corner (3,), cells
     per axis (3,), CSR cell offsets and the point order, cell size.
 
-    ``factor`` * P^(1/3) cells along the longest side; 1.5 puts about 3 points of a 2,500-point
-    surface in each occupied cell (k = 12 queries: 0.5 -> 5.9 ms, 1 -> 4.1, 1.5 -> 4.0, 3 -> 5.2).
+    ``factor`` * P^(1/3) cells along the longest side; 1.5 puts about 3 points of a
+    2,500-point surface in each occupied cell, the fastest for k = 12 queries.
     """
     p = points.shape[0]
     lo = np.empty(3, np.float64)
@@ -306,7 +299,7 @@ def _rows_times(crow, col, kernel, v, out):
 
 
 # The dense solve's loops run over rows of 2-D views (numba then drops the index checks that
-# stop vectorisation: 40-60 -> 7-9 us for a 280 x 300 product) on one thread (a few hundred
+# stop vectorisation, several times faster for a coarse problem) on one thread (a few hundred
 # rows: a parallel region's start-up would cost more than it saves). Its sums are reassociated
 # so that they vectorise: the dense coarse solve agrees with the torch path to rounding only.
 @nb.njit(cache=True, error_model="numpy", fastmath={"reassoc", "contract"})

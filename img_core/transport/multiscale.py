@@ -172,8 +172,7 @@ def coarse_solve(
 
     Returns g (Cy,), the iterations, and under the plan at the last epsilon each source cell's
     barycentre (Cx, 3) and each target cell's preimage (Cy, 3). On a CPU a compiled kernel
-    (``SinkhornConfig.kernels``): ~300 x 300 cells and ~19 iterations were ~400 tensor
-    operations, 5.3 ms of a 16-21 ms global-step match.
+    (``SinkhornConfig.kernels``): in torch it is hundreds of small tensor operations.
     """
     if use_kernels(config, xc):
         _, gc, iterations, to_y, from_x = sinkhorn_kernels.dense_solve(

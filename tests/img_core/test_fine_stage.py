@@ -16,15 +16,10 @@ from img_core.geometry.intersections import self_intersections
 from img_core.geometry.metrics import pm_distance
 from img_core.geometry.sampling import fibonacci_sphere
 from img_core.reference import geodesic_icosphere, icosphere_reference
+from img_core.steps.fine.batches import LocalTraining, chunks, improves
 from img_core.steps.fine.config import FineConfig
-from img_core.steps.fine.stage import (
-    _chunks,
-    _improves,
-    _Local,
-    cloud_distance,
-    fine_mapping,
-    hole_interior,
-)
+from img_core.steps.fine.finish import cloud_distance
+from img_core.steps.fine.stage import fine_mapping, hole_interior
 
 
 @pytest.fixture(scope="module")
@@ -43,12 +38,12 @@ def case(ellipsoid):
 
 def test_chunks_bound_padded_rows_and_keep_every_item():
     sizes = np.array([5, 400, 30, 31, 390, 7, 6, 100])
-    groups = _chunks(sizes, max_rows=800)
+    groups = chunks(sizes, max_rows=800)
     assert sorted(np.concatenate(groups).tolist()) == list(range(len(sizes)))
     for g in groups:
         assert len(g) * sizes[g].max() <= 800 or len(g) == 1
         assert sizes[g].max() <= 1.25 * sizes[g].min()
-    assert max(len(g) for g in _chunks(np.full(10, 5), 10_000, max_items=3)) == 3
+    assert max(len(g) for g in chunks(np.full(10, 5), 10_000, max_items=3)) == 3
 
 
 def test_holdout_verdict_looks_along_the_normals_only():
@@ -59,11 +54,11 @@ def test_holdout_verdict_looks_along_the_normals_only():
     normals = np.tile([0.0, 0.0, 1.0], (40, 1))
     samples = points + np.array([0.2, 0.0, 0.1])
     lm = SimpleNamespace(points=lambda j: np.arange(40))
-    loc = _Local(np.zeros(3), 1.0, samples, samples, samples, np.arange(40),
+    loc = LocalTraining(np.zeros(3), 1.0, samples, samples, samples, np.arange(40),
                  np.ones(40, bool), samples)
-    assert _improves(points, normals, lm, 0, loc, samples - np.array([0.0, 0.0, 0.1]))
-    assert not _improves(points, normals, lm, 0, loc, samples - np.array([0.2, 0.0, 0.0]))
-    assert not _improves(points, normals, lm, 0, loc, samples + np.array([0.0, 0.0, 0.05]))
+    assert improves(points, normals, lm, 0, loc, samples - np.array([0.0, 0.0, 0.1]))
+    assert not improves(points, normals, lm, 0, loc, samples - np.array([0.2, 0.0, 0.0]))
+    assert not improves(points, normals, lm, 0, loc, samples + np.array([0.0, 0.0, 0.05]))
 
 
 def test_untrained_residual_networks_leave_r2_in_place(case):
