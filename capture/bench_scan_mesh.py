@@ -61,8 +61,8 @@ def _poisson(points: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.nd
 
 def run(case, args, mesh, cache) -> dict:
     import img_core
-    from img_core import metrics
     from img_core.config import scaled_epochs
+    from img_core.geometry import metrics
 
     rec = bench_fusion.recording(case, args, mesh, cache)
     frames = bench_fusion.strip(rec.frames, case, np.random.default_rng(args.seed))
@@ -94,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--data", default=None, help="benchmark data folder (Stanford scans)")
     args = parser.parse_args(argv)
     args.views, args.width, args.height, args.points = 36, 640, 480, 2500
-    from img_core.runtime import retain_freed_memory
+    from img_core.training.runtime import retain_freed_memory
 
     retain_freed_memory()
     from capture.synth.shapes import blob

@@ -6,21 +6,22 @@ import logging
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import cast
 
 import numpy as np
 import torch
 
-from img_core.coarse_map import coarse_mapping
 from img_core.config import STAGES, ImgConfig
 from img_core.errors import InputError
-from img_core.fine.blocks import point_spacing
-from img_core.fine.safeguard import untangle
-from img_core.global_map import global_mapping
-from img_core.holes import fill_holes
-from img_core.metrics import self_intersections
-from img_core.mlp import Progress
-from img_core.normalize import Normalization, fit_normalization
+from img_core.geometry.cloud import measure_cloud
+from img_core.geometry.holes import fill_holes
+from img_core.geometry.intersections import self_intersections
+from img_core.geometry.normalize import Normalization, fit_normalization
 from img_core.reference import ReferenceMesh, icosphere_reference
+from img_core.steps.coarse_map import coarse_mapping
+from img_core.steps.fine.safeguard import untangle
+from img_core.steps.global_map import global_mapping
+from img_core.training.mlp import Progress
 from img_core.validate import check_cloud
 
 log = logging.getLogger(__name__)
@@ -42,7 +43,9 @@ class StageResult:
         """Intersecting triangle pairs of this stage's mesh: the count :func:`generate` made
         when it weighed the stage's hole fill, or a new count."""
         counted = self.details.get("self_intersections")
-        return int(self_intersections(self.vertices, faces) if counted is None else counted)
+        if counted is None:
+            return self_intersections(self.vertices, faces)
+        return int(cast(int, counted))
 
 
 @dataclass(frozen=True)
@@ -102,11 +105,9 @@ def cpu_has_amx() -> bool:
 def resolve_precision(precision: str, device: torch.device) -> torch.dtype | None:
     """The hidden layers' training dtype for ``precision`` on ``device`` (None: float32).
 
-    ``auto`` picks bfloat16 only where it was measured to pay: a CPU with AMX tiles. On the 2-core
-    Xeon (AMX-bf16) one training step of the MLP took, float32 -> bfloat16 hidden layers:
-    global (1 MLP, 2,500 samples) 28 -> 9 ms, coarse (32 MLPs x 250) 126 -> 63 ms. Without
-    AMX (bfloat16 matmuls without hardware support) and on CUDA it was not measured, so
-    ``auto`` keeps float32 there; ``bfloat16`` forces it anywhere.
+    ``auto`` picks bfloat16 only where it was measured to pay, a CPU with AMX tiles (training
+    steps two to three times faster; docs/benchmark-history.md); elsewhere it keeps float32, and
+    ``bfloat16`` forces it anywhere.
     """
     if precision not in PRECISIONS:
         raise InputError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
@@ -143,7 +144,7 @@ def hold_back_fill(
     unfilled: np.ndarray, filled: np.ndarray, faces: np.ndarray
 ) -> tuple[np.ndarray, int, int]:
     """``filled`` (V, 3) with the fill's moves shrunk around every self-intersection that
-    ``unfilled`` lacks (:func:`img_core.fine.safeguard.untangle`). Returns the mesh, the
+    ``unfilled`` lacks (:func:`img_core.steps.fine.safeguard.untangle`). Returns the mesh, the
     vertices still moved and its self-intersection count, at most ``unfilled``'s."""
     guarded, held = untangle(unfilled, filled, faces)
     kept = int((np.abs(guarded - unfilled).max(axis=1) > 0).sum())
@@ -163,7 +164,7 @@ def generate(
     """Deform ``reference`` (default: 2,562-vertex icosphere) onto ``points`` (N, 3).
 
     Returns the mesh after each requested stage, in the units and frame of ``points``. The same
-    seed on the same machine and device gives the same mesh.
+    seed on the same hardware, thread count and device gives the same mesh.
     """
     cfg = config or ImgConfig()
     names = check_stages(stages)
@@ -177,18 +178,16 @@ def generate(
     rng = np.random.default_rng(int(seed))
     results: list[StageResult] = []
 
-    spacing = point_spacing(p)
+    cloud = measure_cloud(p)  # the facts every step uses, measured once
 
     def filled(vertices: np.ndarray, last: bool, start: np.ndarray | None):
-        fill = fill_holes(vertices, ref.faces, p, spacing, cfg.holes)
+        fill = fill_holes(vertices, ref.faces, p, cloud.spacing, cfg.holes)
         # No step follows the last one's fill to untangle it, so where it tangles the mesh
         # beyond both the step's output and its input (``start``; None: the sphere, which has
         # none) it is held back around the pairs it adds (``untangle``: the count ends at most
-        # the unfilled output's) rather than undone. Undone whole, the unseen bottom sagged:
-        # iPhone scan at 36,002 vertices, seed 0 at 4b4132e, 1.295 mm instead of 1.231; seed 3
-        # earlier, 1.441 instead of 1.238. Holding back earlier fills too lost more than it
-        # saved: seed 3's global fill at 2,562 vertices added some, and without it the fine
-        # mesh ended at 1.516 mm, not 1.288.
+        # the unfilled output's) rather than undone: undone whole, the unseen bottom of the
+        # iPhone scan sagged. Earlier fills are not held back: that lost more than it saved
+        # (docs/benchmark-history.md, "api.generate: the last fill").
         # Returns the mesh, the vertices filled, the hole triangles and, where it was counted
         # here, {"self_intersections": n} of the mesh returned (callers need not count again).
         if last and fill.filled.size:
@@ -216,7 +215,7 @@ def generate(
     if "coarse" in names:
         t0 = time.perf_counter()
         c = coarse_mapping(p, ref, current, cfg.coarse, cfg.sinkhorn, gen, rng, dev, progress,
-                           low, skip_faces=holes)
+                           low, skip_faces=holes, cloud=cloud)
         current, n_filled, holes, counted = filled(c.vertices, names[-1] == "coarse", current)
         results.append(
             StageResult(
@@ -228,11 +227,11 @@ def generate(
             )
         )
     if "fine" in names:
-        from img_core.fine.stage import fine_mapping
+        from img_core.steps.fine.stage import fine_mapping
 
         t0 = time.perf_counter()
         f = fine_mapping(p, ref, current, cfg.fine, cfg.sinkhorn, gen, dev, progress, low,
-                         skip_faces=holes)
+                         skip_faces=holes, cloud=cloud)
         current, n_filled, _, counted = filled(f.vertices, True, current)
         results.append(
             StageResult(

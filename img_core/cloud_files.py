@@ -327,7 +327,7 @@ def _open3d_points(path: Path) -> np.ndarray:
     level = o3d.utility.get_verbosity_level()
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     try:
-        cloud = o3d.io.read_point_cloud(str(path), remove_nan_points=False,
+        cloud = o3d.io.read_point_cloud(str(path), remove_nan_points=False,  # type: ignore[arg-type]
                                         remove_infinite_points=False)
     finally:
         o3d.utility.set_verbosity_level(level)

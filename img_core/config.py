@@ -4,13 +4,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, fields, replace
 
-from img_core.coarse_map import CoarseConfig
 from img_core.errors import InputError
-from img_core.fine.config import FineConfig
-from img_core.global_map import GlobalConfig
-from img_core.holes import HoleConfig
+from img_core.geometry.holes import HoleConfig
 from img_core.reference import TAU_A
-from img_core.sinkhorn import SinkhornConfig
+from img_core.steps.coarse_map import CoarseConfig
+from img_core.steps.fine.config import FineConfig
+from img_core.steps.global_map import GlobalConfig
+from img_core.transport.sinkhorn import SinkhornConfig
 
 STAGES = ("global", "coarse", "fine")
 """The iMG steps, in the order they run."""
@@ -29,15 +29,15 @@ class ImgConfig:
     sinkhorn: SinkhornConfig = field(default_factory=SinkhornConfig)
     """Correspondence solver shared by all steps."""
     holes: HoleConfig = field(default_factory=HoleConfig)
-    """Fill of the vertices that no point supports, after every step (:mod:`img_core.holes`)."""
+    """Fill of the vertices that no point supports, after every step
+    (:mod:`img_core.geometry.holes`)."""
     tau_a: float = TAU_A
     """Angular radius (rad) of the 32 coarse local meshes."""
     precision: str = "auto"
     """Arithmetic of the MLPs' hidden layers in training steps: ``float32``, ``bfloat16``, or
-    ``auto`` (bfloat16 on a CPU with AMX tiles, float32 otherwise). Parameters, optimiser state,
-    the last layer and every evaluation that produces a mesh stay float32. On the 2-core AMX
-    CPU bfloat16 made one 2,562-vertex mesh of the box 1.7x faster (63 -> 37 s) at the same PM
-    distance; see :func:`img_core.api.resolve_precision`."""
+    ``auto`` (bfloat16 on a CPU with AMX tiles, float32 otherwise; see
+    :func:`img_core.api.resolve_precision`). Parameters, optimiser state, the last layer and
+    every evaluation that produces a mesh stay float32."""
 
 
 def scaled_epochs(config: ImgConfig, factor: float) -> ImgConfig:

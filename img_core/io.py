@@ -40,7 +40,7 @@ def read_points(path: str | Path) -> np.ndarray:
         elif suffix in (".off", ".stl"):
             import trimesh
 
-            pts = np.asarray(trimesh.load(p, force="mesh", process=False).vertices)
+            pts = np.asarray(trimesh.load(p, force="mesh", process=False).vertices)  # type: ignore[attr-defined]
         elif suffix == ".ply":
             pts = read_ply_points(p)
         else:

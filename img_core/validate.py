@@ -1,6 +1,6 @@
 """Checks at iMG's entry that a cloud can be meshed at all, each with a message that says why not.
 
-``check_points`` (img_core.normalize) makes sure of the shape, the count and finite values;
+``check_points`` (img_core.geometry.normalize) makes sure of the shape, the count and finite values;
 these checks add what the mapping needs beyond that: enough distinct points, a real spread in
 three dimensions (a line or a single spot has no surface; a plane is allowed, the sphere is
 flattened onto it), and units that the float32 training arithmetic can hold once the cloud is
@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from img_core.errors import InputError
-from img_core.normalize import MIN_POINTS, check_points
+from img_core.geometry.normalize import MIN_POINTS, check_points
 
 MIN_THICKNESS = 1e-4
 """Second spread over the first (principal axes' RMS) below which a cloud counts as a line."""
@@ -28,7 +28,7 @@ keeps too few digits of the shape after centring."""
 
 def check_spread(points: np.ndarray, min_distinct: int) -> None:
     """Refuse clouds that are a spot, a line or out of float32's reach; ``points`` (N, 3)
-    float64 and finite (as :func:`img_core.normalize.check_points` returns them)."""
+    float64 and finite (as :func:`img_core.geometry.normalize.check_points` returns them)."""
     p = np.asarray(points, dtype=np.float64)
     centre = p.mean(axis=0)
     q = p - centre
