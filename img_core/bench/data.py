@@ -103,7 +103,7 @@ def default_data_dir(repo_root: Path | None = None) -> Path:
     env = os.environ.get(DATA_ENV)
     if env:
         return Path(env)
-    root = repo_root or Path(__file__).resolve().parents[1]
+    root = repo_root or Path(__file__).resolve().parents[2]
     return root.parent / "shared" / "benchmarks"
 
 
