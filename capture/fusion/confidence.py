@@ -74,8 +74,16 @@ def contradictions(
     return out
 
 
-def assess(views: list[ViewCloud], transforms: list[np.ndarray], distance: float) -> Confidence:
+def assess(
+    views: list[ViewCloud],
+    transforms: list[np.ndarray],
+    distance: float,
+    share: np.ndarray | None = None,
+) -> Confidence:
     """The :class:`Confidence` of ``transforms`` (one (4, 4) per view).
+
+    share: the views' :func:`~capture.fusion.free.overlaps` under ``transforms`` when the
+    caller has them already (they are measured otherwise).
 
     Raises:
         FusionError: the median view overlaps the others less than 15 %: the views could not
@@ -83,7 +91,8 @@ def assess(views: list[ViewCloud], transforms: list[np.ndarray], distance: float
     """
     if len(views) < 2:
         return Confidence(np.ones(len(views)), np.zeros(len(views)), [], None)
-    share = overlaps(views, transforms, distance)
+    if share is None:
+        share = overlaps(views, transforms, distance)
     seen_through = contradictions(views, transforms, 2.5 * distance)
     median = float(np.median(share))
     if median < FAIL_OVERLAP or float(np.median(seen_through)) > FAIL_SEEN_THROUGH:

@@ -99,12 +99,13 @@ def overlaps(views: list[ViewCloud], transforms: list[np.ndarray], distance: flo
 
 def release_views(
     views: list[ViewCloud], transforms: list[np.ndarray], config: FusionConfig
-) -> tuple[list[np.ndarray], list[int]]:
+) -> tuple[list[np.ndarray], list[int], np.ndarray]:
     """Free the views that fit the others poorly to any rigid motion onto the rest.
 
     A view whose overlap share (:func:`overlaps`) is under 60 % of the median view's is
     matched globally against all other views as placed; the new placement is kept when it
-    overlaps clearly better. Returns the transforms and the views moved.
+    overlaps clearly better. Returns the transforms, the views moved and every view's
+    overlap share under the returned transforms (for :func:`capture.fusion.confidence.assess`).
     """
     transforms = [np.asarray(t, dtype=np.float64).copy() for t in transforms]
     share = overlaps(views, transforms, config.icp_distance)
@@ -119,7 +120,9 @@ def release_views(
             transforms[k] = fit.transform @ transforms[k]
             moved.append(k)
             log.info("view %d re-seated: overlap %.2f -> %.2f", k, share[k], fit.fitness)
-    return transforms, moved
+    if moved:
+        share = overlaps(views, transforms, config.icp_distance)
+    return transforms, moved, share
 
 
 def free_registration(

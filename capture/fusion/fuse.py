@@ -522,15 +522,20 @@ def _turns_like_a_turntable(registration: Registration) -> bool:
                 and np.all(np.abs(steps) >= 0.25 * typical))
 
 
-def _release(views: list[ViewCloud], registration: Registration, config) -> Registration:
-    """Free views that a turn cannot lay onto the rest (the object was moved on the disc)."""
+def _release(
+    views: list[ViewCloud], registration: Registration, config
+) -> tuple[Registration, np.ndarray | None]:
+    """Free views that a turn cannot lay onto the rest (the object was moved on the disc).
+
+    Returns the registration and the views' overlap shares under it (None when not measured).
+    """
     if len(views) < 3:
-        return registration
-    transforms, moved = release_views(views, registration.transforms, config)
+        return registration, None
+    transforms, moved, share = release_views(views, registration.transforms, config)
     if not moved:
-        return registration
+        return registration, share
     figures = {**registration.figures, "released_views": [views[k].index for k in moved]}
-    return replace(registration, transforms=transforms, figures=figures)
+    return replace(registration, transforms=transforms, figures=figures), share
 
 
 def _quality(views: list[ViewCloud], transforms: list[np.ndarray], distance: float) -> list:
@@ -618,11 +623,12 @@ def fuse(
 
     t0 = time.perf_counter()
     registration = _register(acc, centre, config, progress)
+    share = None
     if acc.mode != "poses" and not acc.virtual:
-        registration = _release(views, registration, config)
+        registration, share = _release(views, registration, config)
     if registration.plane is not None:
         plane = registration.plane
-    confidence = assess(views, registration.transforms, config.icp_distance)
+    confidence = assess(views, registration.transforms, config.icp_distance, share)
     warnings = [w for w in (confidence.warning, registration.figures.get("alone_warning")) if w]
     for line in warnings:
         log.info("%s", line)

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from capture.errors import FusionError
-from capture.fusion.turntable import Plane, fit_plane_lsq, occupied_count
+from capture.fusion.turntable import Plane, fit_plane_lsq, footprint_labels
 
 log = logging.getLogger(__name__)
 
@@ -137,20 +137,6 @@ def peel_planes(
     return planes
 
 
-def _components(coords: np.ndarray, cell: float, min_count: int) -> tuple[np.ndarray, tuple]:
-    """8-connected blobs of occupied footprint cells: (N,) label per point (0: none), grid."""
-    from scipy import ndimage
-
-    lo = coords.min(axis=0)
-    ij = np.floor((coords - lo) / cell).astype(np.int64)
-    shape = tuple(int(s) for s in ij.max(axis=0) + 1)
-    flat = ij[:, 0] * shape[1] + ij[:, 1]
-    counts = np.bincount(flat, minlength=shape[0] * shape[1]).reshape(shape)
-    labels, _ = ndimage.label(counts >= occupied_count(counts, min_count),
-                              structure=np.ones((3, 3), dtype=int))  # fmt: skip
-    return labels.reshape(-1)[flat], (lo, shape)
-
-
 def _ring_share(footprint: np.ndarray, plane_2d: np.ndarray, cell: float) -> float:
     """Share of the cells in a ring around a footprint (K, 2) that hold plane points (M, 2)."""
     from scipy import ndimage
@@ -200,7 +186,7 @@ def _assess(
     if len(above) < config.component_min_points:
         return None
     coords = plane.to_2d(points[above])
-    labels, _ = _components(coords, config.component_cell, config.component_min_points)
+    labels, _, _ = footprint_labels(coords, config.component_cell, config.component_min_points)
     if not labels.any():
         return None
     labelled = labels > 0

@@ -114,20 +114,12 @@ def footprint_component(
     comes nearest to ``hint`` (2,) wins, or the one with most points when ``hint`` is None.
     Returns an (N,) bool mask of the points in that blob (all False when nothing is occupied).
     """
-    from scipy import ndimage
-
     if len(coords) == 0:
         return np.zeros(0, dtype=bool)
-    lo = coords.min(axis=0)
-    ij = np.floor((coords - lo) / cell).astype(np.int64)
-    shape = tuple(int(s) for s in ij.max(axis=0) + 1)
-    flat = ij[:, 0] * shape[1] + ij[:, 1]
-    counts = np.bincount(flat, minlength=shape[0] * shape[1]).reshape(shape)
-    labels, n = ndimage.label(counts >= occupied_count(counts, min_count),
-                              structure=np.ones((3, 3), dtype=int))  # fmt: skip
+    point_label, labels, lo = footprint_labels(coords, cell, min_count)
+    n = int(labels.max())
     if n == 0:
         return np.zeros(len(coords), dtype=bool)
-    point_label = labels.reshape(-1)[flat]
     if hint is None:
         sizes = np.bincount(point_label, minlength=n + 1)
         sizes[0] = 0
@@ -138,6 +130,27 @@ def footprint_component(
         d = np.linalg.norm(centres - np.asarray(hint)[None, :], axis=1)
         best = int(labels[ii[np.argmin(d)], jj[np.argmin(d)]])
     return point_label == best
+
+
+def footprint_labels(
+    coords: np.ndarray, cell: float, min_count: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """8-connected blobs of occupied footprint cells.
+
+    coords: (N >= 1, 2) in-plane coordinates; a cell of ``cell`` metres is occupied with
+    :func:`occupied_count` points. Returns each point's blob label (N,) (0: its cell is not
+    occupied), the (I, J) label grid and the grid's lower corner (2,).
+    """
+    from scipy import ndimage
+
+    lo = coords.min(axis=0)
+    ij = np.floor((coords - lo) / cell).astype(np.int64)
+    shape = tuple(int(s) for s in ij.max(axis=0) + 1)
+    flat = ij[:, 0] * shape[1] + ij[:, 1]
+    counts = np.bincount(flat, minlength=shape[0] * shape[1]).reshape(shape)
+    labels, _ = ndimage.label(counts >= occupied_count(counts, min_count),
+                              structure=np.ones((3, 3), dtype=int))  # fmt: skip
+    return labels.reshape(-1)[flat], labels, lo
 
 
 def occupied_count(counts: np.ndarray, min_count: int) -> int:
