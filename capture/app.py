@@ -91,15 +91,6 @@ def mesh_report(generation, points: np.ndarray) -> dict[str, object]:
     }
 
 
-def write_mesh_outputs(stage_dir: Path, generation) -> None:
-    """mesh.ply (the final stage) plus mesh_<stage>.ply for every earlier stage."""
-    from img_core.io import write_mesh_ply
-
-    write_mesh_ply(stage_dir / "mesh.ply", generation.vertices, generation.faces)
-    for s in generation.stages[:-1]:
-        write_mesh_ply(stage_dir / f"mesh_{s.name}.ply", s.vertices, generation.faces)
-
-
 def reduce_points(points: np.ndarray, target: int) -> tuple[np.ndarray, dict[str, object]]:
     """A cloud larger than ``target`` farthest-point sampled down to it, as fusion reduces its
     cloud (0: keep every point); returns the points and the report's ``reduction`` entry.
@@ -157,24 +148,68 @@ def progress_bars(args: argparse.Namespace):
     return _PausingProgress(bars) if os.environ.get(TEST_PAUSE) else bars
 
 
-def run_points(args: argparse.Namespace) -> int:
-    from img_core.io import atomic_outputs, check_outdir, read_points, write_json
+@dataclasses.dataclass(frozen=True)
+class ItemOutputs:
+    """What one run writes, as arrays: the single modes write it to OUTDIR, the batch to
+    ``items/NAME/`` (computed in a worker process, so plain arrays that pickle cheaply).
+
+    ``meshes``: (stage name, (V, 3) vertices) in stage order, the last one the final mesh;
+    ``cloud``: the fused cloud's points and normals (recordings only)."""
+
+    report: dict[str, object]
+    faces: np.ndarray
+    meshes: list[tuple[str, np.ndarray]]
+    cloud: tuple[np.ndarray, np.ndarray | None] | None = None
+
+    @property
+    def vertices(self) -> np.ndarray:
+        return self.meshes[-1][1]
+
+
+def write_outputs(stage_dir: Path, outputs: ItemOutputs) -> None:
+    """cloud.ply (recordings), mesh.ply (the final stage), mesh_<stage>.ply for every earlier
+    stage, then report.json (last: a folder with a report is complete)."""
+    from img_core.io import write_json, write_mesh_ply, write_points_ply
+
+    if outputs.cloud is not None:
+        write_points_ply(stage_dir / "cloud.ply", *outputs.cloud)
+    write_mesh_ply(stage_dir / "mesh.ply", outputs.vertices, outputs.faces)
+    for name, vertices in outputs.meshes[:-1]:
+        write_mesh_ply(stage_dir / f"mesh_{name}.ply", vertices, outputs.faces)
+    pause_for_tests("writing")
+    write_json(stage_dir / "report.json", outputs.report)
+
+
+def _outputs(generation, report: dict[str, object], cloud=None) -> ItemOutputs:
+    return ItemOutputs(report=report, faces=np.asarray(generation.faces),
+                       meshes=[(s.name, np.asarray(s.vertices)) for s in generation.stages],
+                       cloud=cloud)
+
+
+def mesh_cloud_file(path: str | Path, args: argparse.Namespace, progress) -> ItemOutputs:
+    """``--points``: read, check and reduce the cloud, then mesh it."""
+    from img_core.io import read_points
     from img_core.validate import check_cloud
 
-    check_outdir(args.output)
-    points, reduction = reduce_points(check_cloud(read_points(args.points)), args.points_target)
+    points, reduction = reduce_points(check_cloud(read_points(path)), args.points_target)
     pause_for_tests("reading")
+    generation = mesh_points(points, args, progress)
+    report = {"mode": "points", "input": str(path), "reduction": reduction,
+              **mesh_report(generation, points)}
+    return _outputs(generation, report)
+
+
+def run_points(args: argparse.Namespace) -> int:
+    from img_core.io import atomic_outputs, check_outdir
+
+    check_outdir(args.output)
     bars = progress_bars(args)
     try:
-        generation = mesh_points(points, args, bars)
+        outputs = mesh_cloud_file(args.points, args, bars)
     finally:
         bars.close()
-    report = {"mode": "points", "input": str(args.points), "reduction": reduction,
-              **mesh_report(generation, points)}
     with atomic_outputs(args.output) as stage:
-        write_mesh_outputs(stage, generation)
-        pause_for_tests("writing")
-        write_json(stage / "report.json", report)
+        write_outputs(stage, outputs)
     log.info("wrote %s", args.output)
     return 0
 
@@ -266,27 +301,40 @@ def replay_report(cloud, described, generation, args, truth) -> dict[str, object
     return report
 
 
+def mesh_recording(location: str | None, args: argparse.Namespace, progress,
+                   frames=None, warn=None) -> ItemOutputs:
+    """``--replay`` / ``--live``: fuse the recording (or the captured ``frames``), then mesh
+    the cloud. ``warn`` receives each of fusion's warning lines."""
+    if args.truth and not Path(args.truth).is_file():
+        raise CaptureError(f"truth mesh not found: {args.truth}")
+    cloud, described, truth = fuse_recording(location, args, progress, frames)
+    if hasattr(progress, "close"):
+        progress.close()
+    for line in cloud.figures.get("warnings", []):
+        if warn is not None:
+            warn(line)
+    generation = mesh_points(cloud.points, args, progress)
+    report = replay_report(cloud, described, generation, args, truth)
+    return _outputs(generation, report, cloud=(cloud.points, cloud.normals))
+
+
+def _stderr_warning(line: str) -> None:
+    sys.stderr.write(f"warning: {line}\n")
+
+
 def run_replay(args: argparse.Namespace, frames=None) -> int:
-    from img_core.io import atomic_outputs, check_outdir, write_json, write_points_ply
+    from img_core.io import atomic_outputs, check_outdir
 
     if args.truth and not Path(args.truth).is_file():
         raise CaptureError(f"truth mesh not found: {args.truth}")
     check_outdir(args.output)
     bars = progress_bars(args)
     try:
-        cloud, described, truth = fuse_recording(args.replay, args, bars, frames)
-        bars.close()
-        for line in cloud.figures.get("warnings", []):
-            sys.stderr.write(f"warning: {line}\n")
-        generation = mesh_points(cloud.points, args, bars)
+        outputs = mesh_recording(args.replay, args, bars, frames, warn=_stderr_warning)
     finally:
         bars.close()
-    report = replay_report(cloud, described, generation, args, truth)
     with atomic_outputs(args.output) as stage:
-        write_points_ply(stage / "cloud.ply", cloud.points, cloud.normals)
-        write_mesh_outputs(stage, generation)
-        pause_for_tests("writing")
-        write_json(stage / "report.json", report)
+        write_outputs(stage, outputs)
     return 0
 
 

@@ -38,7 +38,13 @@ def build_parser() -> argparse.ArgumentParser:
     mode.add_argument(
         "--live", action="store_true", help="scan live with an OAK camera on a turntable rig"
     )
-    p.add_argument("-o", "--output", metavar="OUTDIR", default="out", help="output folder")
+    mode.add_argument(
+        "--batch", nargs="+", metavar="INPUT",
+        help="mesh many inputs (recordings, clouds, folders or globs of them) into one "
+        "dataset in OUTDIR: vertices.npy (N, V, 3), faces.npy, manifest.jsonl, items/NAME/; "
+        "a rerun skips what is done")
+    p.add_argument("-o", "--output", metavar="OUTDIR", default="out",
+                   help="output folder (with --batch: the dataset folder)")
 
     mesh = p.add_argument_group("isomorphic mesh (iMG)")
     mesh.add_argument(
@@ -122,6 +128,24 @@ def build_parser() -> argparse.ArgumentParser:
         help="equal turn between frames in degrees (frame k at k*DEG); a first guess, as --angles",
     )  # fmt: skip
 
+    batch = p.add_argument_group(
+        "batch (exit 0: every item done; 3: some failed, each a row with its error; "
+        "130: interrupted, the finished items kept)")
+    batch.add_argument(
+        "--workers", type=int, metavar="N",
+        help="worker processes meshing at once (default 1; with --ray: the cluster's CPUs / "
+        "--threads); each gets cores / N torch threads unless --threads says")
+    batch.add_argument(
+        "--ray", nargs="?", const="auto", metavar="auto|local|ADDRESS",
+        help="run the items on a Ray cluster (pip install 'img-capture[ray]'): auto = the "
+        "cluster this machine belongs to (`ray start --head`), local = start one here, or a "
+        "cluster's address; inputs must be readable at the same path on every node")
+    batch.add_argument(
+        "--gpus-per-worker", type=float, metavar="F",
+        help="GPUs each Ray worker asks for (default 1 with --device cuda, else 0)")
+    batch.add_argument("--retry-failed", action="store_true",
+                       help="mesh again the items that failed in an earlier run")
+
     live = p.add_argument_group("live scanning")
     live.add_argument(
         "--camera",
@@ -179,6 +203,16 @@ def check_options(args: argparse.Namespace) -> None:
 
         check_reference_budget(args.ref_vertices)  # up front: not after minutes of fusion
     need(args.views >= 3, f"--views must be >= 3, got {args.views}")
+    batch_only = [name for name, given in (
+        ("--workers", args.workers is not None), ("--ray", args.ray is not None),
+        ("--gpus-per-worker", args.gpus_per_worker is not None),
+        ("--retry-failed", args.retry_failed)) if given]
+    need(bool(args.batch) or not batch_only, f"{', '.join(batch_only)} applies to --batch only")
+    need(args.workers is None or 1 <= args.workers <= 1024,
+         f"--workers must be 1 .. 1024, got {args.workers}")
+    need(args.gpus_per_worker is None or 0 <= args.gpus_per_worker <= 64,
+         f"--gpus-per-worker must be 0 .. 64, got {args.gpus_per_worker}")
+    need(not (args.batch and args.truth), "--truth names one mesh; it does not apply to --batch")
     need(0 <= args.settle <= 3600, f"--settle must be 0 .. 3600 seconds, got {args.settle}")
 
 
@@ -192,6 +226,10 @@ def _run(args: argparse.Namespace) -> int:
 
         torch.set_num_threads(args.threads)
 
+    if args.batch:
+        from capture.batch.run import run_batch
+
+        return run_batch(args, warn=lambda line: print(f"warning: {line}", file=sys.stderr))
     if args.points:
         return app.run_points(args)
     if args.replay:
@@ -211,8 +249,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (CaptureError, ImgError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        print("error: interrupted; nothing was written", file=sys.stderr)
+    except KeyboardInterrupt as exc:
+        print(f"error: {exc or 'interrupted; nothing was written'}", file=sys.stderr)
         return 130
 
 

@@ -65,3 +65,49 @@ class Bars:
             self._bar.close()
         self._bar = None
         self._task = None
+
+
+class ItemBar:
+    """The batch's progress over items, with an ETA and the count of failed items: a tqdm bar
+    on a terminal, one line per finished item otherwise. Failed items' error lines are shown
+    as they come (above the bar)."""
+
+    def __init__(self, total: int, done: int = 0, failed: int = 0, enabled: bool = True,
+                 stream: TextIO | None = None) -> None:
+        self.stream = stream if stream is not None else sys.stderr
+        self.enabled = enabled
+        self.total, self.done, self.failed, self.start_done = total, done, failed, done
+        self._started = time.perf_counter()
+        self._bar: Any = None
+        isatty = getattr(self.stream, "isatty", None)
+        if enabled and isatty and isatty():
+            from tqdm import tqdm
+
+            self._bar = tqdm(total=total, initial=done, desc="meshes", unit="item",
+                             dynamic_ncols=True, file=self.stream)
+            self._bar.set_postfix(failed=failed)
+
+    def step(self, failed: bool = False, line: str | None = None) -> None:
+        self.done += 1
+        self.failed += int(failed)
+        if not self.enabled:
+            return
+        if self._bar is not None:
+            if line:
+                self._bar.write(f"failed: {line}", file=self.stream)
+            self._bar.set_postfix(failed=self.failed)
+            self._bar.update(1)
+            return
+        if line:
+            print(f"failed: {line}", file=self.stream, flush=True)
+        seconds = time.perf_counter() - self._started
+        fresh = self.done - self.start_done
+        left = self.total - self.done
+        eta = f", ETA {seconds / fresh * left:.0f} s" if fresh and left else ""
+        print(f"meshes: {self.done}/{self.total} ({self.failed} failed), {seconds:.0f} s{eta}",
+              file=self.stream, flush=True)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+        self._bar = None

@@ -1,0 +1,202 @@
+"""Writing the dataset folder (layout: :mod:`img_core.dataset`), item by item.
+
+Each item is staged in a temporary folder and swapped into ``items/NAME/`` whole; its
+``item.json`` (the manifest entry) says whether it is done or failed and under which key. The
+top-level arrays and manifest are rebuilt from the items at each commit, each file written to a
+temporary name and renamed, so an interrupted batch leaves a valid dataset of the items
+finished so far.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import shutil
+import signal
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from capture.errors import CaptureError
+from img_core.dataset import FACES, ITEMS, MANIFEST, SUMMARY, VERTICES
+from img_core.errors import OutputError
+
+ITEM_FILE = "item.json"
+ARRAYS = "arrays.npz"
+"""Per item: the final mesh's vertices (float32) and faces, for stacking without a PLY reader."""
+
+
+@contextlib.contextmanager
+def held_interrupts() -> Iterator[None]:
+    """Ctrl-C waits until the block is done (renames: milliseconds), then takes effect."""
+    try:
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    except (AttributeError, ValueError):  # not the main thread, or no pthreads
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def _faces_digest(faces: np.ndarray) -> str:
+    return hashlib.sha256(np.ascontiguousarray(faces, dtype="<i4").tobytes()).hexdigest()[:16]
+
+
+class DatasetWriter:
+    """The dataset folder ``root``: reads back what earlier runs finished, writes new items."""
+
+    def __init__(self, root: str | Path) -> None:
+        from img_core.io import check_outdir
+
+        self.root = check_outdir(root)
+        self.items = self.root / ITEMS
+        try:
+            self.items.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise OutputError(f"cannot create dataset folder {self.root}: {exc.strerror}") \
+                from None
+        self.last_commit = 0.0
+
+    # -- what is there -------------------------------------------------------------------
+
+    def stored(self) -> dict[str, dict[str, Any]]:
+        """Every item's entry on disk by name (an unreadable ``item.json`` counts as absent)."""
+        found = {}
+        for folder in sorted(self.items.iterdir()):
+            path = folder / ITEM_FILE
+            if folder.name.startswith(".") or not path.is_file():
+                continue
+            try:
+                entry = json.loads(path.read_text())
+            except (OSError, ValueError):
+                continue
+            usable = isinstance(entry, dict) and (
+                entry.get("status") == "failed"
+                or (entry.get("status") == "done" and (folder / ARRAYS).is_file()))
+            if usable:
+                found[folder.name] = entry
+        return found
+
+    # -- writing an item -----------------------------------------------------------------
+
+    def _swap_in(self, stage: Path, name: str) -> None:
+        target = self.items / name
+        old = None
+        with held_interrupts():
+            if target.exists():
+                old = Path(tempfile.mkdtemp(prefix=f".{name}.old-", dir=self.items))
+                target.replace(old / name)
+            stage.replace(target)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+
+    @contextlib.contextmanager
+    def _staged(self, name: str) -> Iterator[Path]:
+        stage = Path(tempfile.mkdtemp(prefix=f".{name}.partial-", dir=self.items))
+        try:
+            yield stage
+            self._swap_in(stage, name)
+        except OSError as exc:
+            raise OutputError(f"cannot write item {name} in {self.items}: {exc.strerror}") \
+                from None
+        finally:
+            shutil.rmtree(stage, ignore_errors=True)
+
+    def write_item(self, entry: dict[str, Any], outputs=None) -> None:
+        """Write one finished item: its outputs (when done) and ``item.json`` last."""
+        from capture.app import write_outputs
+
+        with self._staged(entry["name"]) as stage:
+            if outputs is not None:
+                write_outputs(stage, outputs)
+                np.savez(stage / ARRAYS, vertices=np.asarray(outputs.vertices, np.float32),
+                         faces=np.asarray(outputs.faces, np.int32))
+                entry["faces_digest"] = _faces_digest(outputs.faces)
+            (stage / ITEM_FILE).write_text(json.dumps(entry, indent=2) + "\n")
+
+    def copy_item(self, source: str, entry: dict[str, Any]) -> None:
+        """An item done under another name (same content and settings): copied, not meshed."""
+        with self._staged(entry["name"]) as stage:
+            for f in (self.items / source).iterdir():
+                if f.is_file() and f.name != ITEM_FILE:
+                    shutil.copy2(f, stage / f.name)
+            (stage / ITEM_FILE).write_text(json.dumps(entry, indent=2) + "\n")
+
+    # -- the stacked arrays ----------------------------------------------------------------
+
+    def commit(self, entries: list[dict[str, Any]], summary: dict[str, Any] | None = None
+               ) -> int:
+        """Rebuild ``vertices.npy``, ``faces.npy`` and the manifest from ``entries`` (manifest
+        order; each done entry's arrays read from its item folder). Returns the row count."""
+        done = [e for e in entries if e["status"] == "done"]
+        digests = {e.get("faces_digest") for e in done}
+        if len(digests) > 1:
+            raise CaptureError("items of this batch have different triangles; "
+                               "was the dataset folder written with another reference?")
+        rows: list[dict[str, Any]] = []
+        tmp: list[tuple[Path, Path]] = []
+        try:
+            faces = None
+            vertices = None
+            for i, entry in enumerate(done):
+                with np.load(self.items / entry["name"] / ARRAYS) as arrays:
+                    if vertices is None:
+                        faces = arrays["faces"]
+                        path = self._tmp(VERTICES)
+                        tmp.append((path, self.root / VERTICES))
+                        vertices = np.lib.format.open_memmap(
+                            path, mode="w+", dtype=np.float32,
+                            shape=(len(done), *arrays["vertices"].shape))
+                    vertices[i] = arrays["vertices"]
+            if vertices is None:
+                path = self._tmp(VERTICES)
+                tmp.append((path, self.root / VERTICES))
+                np.save(path, np.zeros((0, 0, 3), np.float32))
+                faces = np.zeros((0, 3), np.int32)
+            else:
+                vertices.flush()
+                del vertices
+            path = self._tmp(FACES)
+            tmp.append((path, self.root / FACES))
+            np.save(path, np.asarray(faces, np.int32))
+            row = 0
+            for entry in entries:
+                shown = {k: v for k, v in entry.items() if k != "faces_digest"}
+                shown["row"] = None
+                if entry["status"] == "done":
+                    shown["row"], row = row, row + 1
+                rows.append(shown)
+            path = self._tmp(MANIFEST)
+            tmp.append((path, self.root / MANIFEST))
+            path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+            if summary is not None:
+                path = self._tmp(SUMMARY)
+                tmp.append((path, self.root / SUMMARY))
+                path.write_text(json.dumps(summary, indent=2) + "\n")
+            with held_interrupts():
+                for source, target in tmp:
+                    source.replace(target)
+            tmp.clear()
+        except OSError as exc:
+            raise OutputError(f"cannot write the dataset in {self.root}: {exc.strerror}") \
+                from None
+        finally:
+            for source, _ in tmp:
+                source.unlink(missing_ok=True)
+        self.last_commit = time.monotonic()
+        return len(done)
+
+    def _tmp(self, name: str) -> Path:
+        # The name ends as the real one (.npy): np.save would append ".npy" otherwise.
+        handle, path = tempfile.mkstemp(prefix=f".{name}.partial-", suffix=Path(name).suffix,
+                                        dir=self.root)
+        os.close(handle)
+        return Path(path)

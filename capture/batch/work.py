@@ -1,0 +1,133 @@
+"""One batch item, meshed inside a worker process exactly as the single modes mesh one input.
+
+The worker returns plain arrays and one error line, never raises for a bad input: one bad
+input is a failed row, not the end of the batch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import time
+import traceback
+from dataclasses import dataclass, field
+
+from capture.batch.inputs import BatchItem
+from capture.errors import CaptureError
+from img_core.errors import ImgError
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class ItemResult:
+    """What a worker sends back: ``outputs`` (:class:`capture.app.ItemOutputs`) when done,
+    ``error`` (one line) when failed; ``seconds`` the item's wall time in the worker;
+    ``first`` whether it was that worker's first item (it pays the start-up costs)."""
+
+    name: str
+    status: str
+    seconds: float
+    first: bool
+    worker: str
+    error: str | None = None
+    outputs: object | None = None
+    extra: dict[str, object] = field(default_factory=dict)
+
+
+@dataclass
+class WorkerState:
+    """A worker's settings, kept for its life: the command's options and its thread count."""
+
+    args: argparse.Namespace
+    threads: int
+    items_done: int = 0
+    started: float = field(default_factory=time.perf_counter)
+    warm_seconds: float = 0.0
+
+
+def quiet_numba() -> None:
+    """Prefer OpenMP to TBB for numba's parallel kernels: an old libtbb makes numba print a
+    warning on every fresh process. Only a default: a user's own setting wins."""
+    os.environ.setdefault("NUMBA_THREADING_LAYER_PRIORITY", "omp tbb workqueue")
+
+
+def start_worker(args: argparse.Namespace, threads: int) -> WorkerState:
+    """Set up a worker process: threads, logging, imports and the compiled kernels, once,
+    before its first item (reported as ``warm_seconds``)."""
+    quiet_numba()
+    t0 = time.perf_counter()
+    import torch
+
+    from capture import app  # noqa: F401 - the imports every item needs, paid once
+    from img_core.training.runtime import retain_freed_memory
+
+    torch.set_num_threads(max(1, threads))
+    retain_freed_memory()
+    logging.getLogger().setLevel(logging.ERROR)
+    try:
+        warm_up()
+    except Exception as exc:
+        log.debug("warm-up failed: %s", exc)
+    state = WorkerState(args=args, threads=threads)
+    state.warm_seconds = time.perf_counter() - t0
+    return state
+
+
+def warm_up() -> None:
+    """Mesh a tiny ellipsoid with a few steps of every stage, so that the numba kernels are
+    loaded from their on-disk cache (or compiled into it, once for every worker of the
+    install) and torch's first-call costs are paid before the first real item."""
+    import numpy as np
+
+    import img_core
+    from img_core.config import scaled_epochs
+
+    rng = np.random.default_rng(0)
+    points = rng.normal(size=(300, 3))
+    points *= np.array([0.05, 0.04, 0.03]) / np.linalg.norm(points, axis=1, keepdims=True)
+    img_core.generate(points, reference=img_core.icosphere_reference(642),
+                      config=scaled_epochs(img_core.ImgConfig(), 0.01), seed=0)
+
+
+def _item_args(args: argparse.Namespace, item: BatchItem) -> argparse.Namespace:
+    values = dict(vars(args))
+    values.update(points=None, replay=None, truth=None, quiet=True)
+    values["points" if item.kind == "cloud" else "replay"] = str(item.path)
+    return argparse.Namespace(**values)
+
+
+def _quiet(task: str, done: int, total: int) -> None:
+    """Per-item progress is not shown: the batch's bar counts items."""
+
+
+def mesh_item(state: WorkerState, item: BatchItem) -> ItemResult:
+    """Mesh one item; a bad input (or any failure but an interrupt) is a failed result."""
+    from capture import app
+
+    first = state.items_done == 0
+    state.items_done += 1
+    worker = f"{os.uname().nodename}:{os.getpid()}"
+    t0 = time.perf_counter()
+    args = _item_args(state.args, item)
+    warnings: list[str] = []
+    try:
+        if not item.path.exists():
+            raise CaptureError(f"input not found: {item.path}")
+        if item.kind == "cloud":
+            outputs = app.mesh_cloud_file(item.path, args, _quiet)
+        else:
+            outputs = app.mesh_recording(str(item.path), args, _quiet, warn=warnings.append)
+    except (CaptureError, ImgError) as exc:
+        return ItemResult(item.name, "failed", time.perf_counter() - t0, first, worker,
+                          error=str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+    except (KeyboardInterrupt, SystemExit):
+        raise
+    except BaseException as exc:
+        log.debug("item %s crashed:\n%s", item.name, traceback.format_exc())
+        line = f"internal error: {type(exc).__name__}: {exc}".splitlines()[0]
+        return ItemResult(item.name, "failed", time.perf_counter() - t0, first, worker,
+                          error=line)
+    return ItemResult(item.name, "done", time.perf_counter() - t0, first, worker,
+                      outputs=outputs, extra={"warnings": warnings})
