@@ -15,7 +15,7 @@ from typing import Any
 from capture.batch.dataset import DatasetWriter
 from capture.batch.inputs import BatchItem, expand_inputs
 from capture.batch.keys import content_digest, item_key, settings_of
-from capture.batch.work import ItemResult, quiet_numba
+from capture.batch.work import ItemResult
 from capture.progress import ItemBar
 
 log = logging.getLogger(__name__)
@@ -111,7 +111,6 @@ def _pool(args: argparse.Namespace, todo: int):
 def run_batch(args: argparse.Namespace, warn=None) -> int:
     """Run the batch; returns 0 when every item is done, :data:`EXIT_SOME_FAILED` otherwise.
     ``warn`` receives warning lines meant for the user (the CLI prints them)."""
-    quiet_numba()
     say = warn or log.warning
     items, notes = expand_inputs(args.batch)
     for line in notes:

@@ -47,16 +47,9 @@ class WorkerState:
     warm_seconds: float = 0.0
 
 
-def quiet_numba() -> None:
-    """Prefer OpenMP to TBB for numba's parallel kernels: an old libtbb makes numba print a
-    warning on every fresh process. Only a default: a user's own setting wins."""
-    os.environ.setdefault("NUMBA_THREADING_LAYER_PRIORITY", "omp tbb workqueue")
-
-
 def start_worker(args: argparse.Namespace, threads: int) -> WorkerState:
     """Set up a worker process: threads, logging, imports and the compiled kernels, once,
     before its first item (reported as ``warm_seconds``)."""
-    quiet_numba()
     t0 = time.perf_counter()
     import torch
 
@@ -76,19 +69,19 @@ def start_worker(args: argparse.Namespace, threads: int) -> WorkerState:
 
 
 def warm_up() -> None:
-    """Mesh a tiny ellipsoid with a few steps of every stage, so that the numba kernels are
-    loaded from their on-disk cache (or compiled into it, once for every worker of the
-    install) and torch's first-call costs are paid before the first real item."""
-    import numpy as np
+    """Solve two Sinkhorn matchings large enough for the multiscale numba kernels (a cold
+    one, then a warm one that reuses its support), so that the kernels are loaded from their
+    on-disk cache, or compiled into it once for every worker of the install, before the
+    first item rather than inside it."""
+    import torch
 
-    import img_core
-    from img_core.config import scaled_epochs
+    from img_core.transport.sinkhorn import match
 
-    rng = np.random.default_rng(0)
-    points = rng.normal(size=(300, 3))
-    points *= np.array([0.05, 0.04, 0.03]) / np.linalg.norm(points, axis=1, keepdims=True)
-    img_core.generate(points, reference=img_core.icosphere_reference(642),
-                      config=scaled_epochs(img_core.ImgConfig(), 0.01), seed=0)
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(1100, 3, generator=g)
+    y = torch.randn(1100, 3, generator=g)
+    state = match(x, y).state
+    match(x * 1.01, y, warm=state)
 
 
 def _item_args(args: argparse.Namespace, item: BatchItem) -> argparse.Namespace:

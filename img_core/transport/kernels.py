@@ -21,8 +21,15 @@ helpers; split, each file would import the others' private loops.
 
 from __future__ import annotations
 
+import os
+
 import numba as nb
 import numpy as np
+
+if not {"NUMBA_THREADING_LAYER", "NUMBA_THREADING_LAYER_PRIORITY"} & os.environ.keys():
+    # OpenMP before TBB for the parallel kernels: with an old libtbb installed, numba's default
+    # (TBB first) prints a warning in every fresh process. The user's own choice wins.
+    nb.config.THREADING_LAYER_PRIORITY = ["omp", "tbb", "workqueue"]  # type: ignore[attr-defined]
 
 _TINY = np.float32(np.finfo(np.float32).tiny)
 _LOW = np.float32(-80.0)  # the torch path's exponent clamp (its exp's fast range)
