@@ -51,10 +51,26 @@ def mesh_points(points: np.ndarray, args: argparse.Namespace, progress: Bars):
     )
 
 
+def distance_measure():
+    """The report's point-to-mesh distance and its name: Open3D's (the evaluation's reference
+    implementation) when installed, else the steps' own exact query, so that ``--points``
+    runs where Open3D is missing (it needs libusb; some platforms have no wheel)."""
+    try:
+        import open3d  # noqa: F401
+    except ImportError:
+        from img_core.geometry.closest import point_to_mesh
+
+        return point_to_mesh, "img_core.geometry.closest (Open3D not installed)"
+    from img_core.geometry.metrics import point_to_mesh
+
+    return point_to_mesh, "open3d RaycastingScene"
+
+
 def mesh_report(generation, points: np.ndarray) -> dict[str, object]:
     """Report fields every mode shares: sizes, per-stage seconds/loss/quality."""
     from img_core.geometry import metrics
 
+    point_to_mesh, measured_by = distance_measure()
     faces = generation.faces
     # Distances in the centred frame (float64 centre): a cloud far from the origin keeps its
     # digits when the metrics turn coordinates into float32.
@@ -68,7 +84,7 @@ def mesh_report(generation, points: np.ndarray) -> dict[str, object]:
                 "seconds": round(s.seconds, 3),
                 "loss": s.loss,
                 "cloud_to_mesh_mean": float(
-                    metrics.point_to_mesh(points, s.vertices - centre, faces).mean()
+                    point_to_mesh(points, s.vertices - centre, faces).mean()
                 ),
                 "self_intersections": s.self_intersections(faces),
                 **s.details,
@@ -86,6 +102,7 @@ def mesh_report(generation, points: np.ndarray) -> dict[str, object]:
         "stages": stages,
         "final_loss": final["loss"],
         "pm_distance_cloud_to_mesh": final["cloud_to_mesh_mean"],
+        "distances_by": measured_by,
         "machine": {"python": platform.python_version(), "platform": platform.platform(),
                     "device": generation.device, "precision": generation.precision},
     }
@@ -101,13 +118,30 @@ def reduce_points(points: np.ndarray, target: int) -> tuple[np.ndarray, dict[str
     facts: dict[str, object] = {"input_points": n, "points_target": target, "method": "none"}
     if target <= 0 or n <= target:
         return points, facts
-    import open3d as o3d
-
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    kept = np.asarray(cloud.farthest_point_down_sample(target).points, dtype=np.float64)
+    try:
+        import open3d as o3d
+    except ImportError:
+        kept = farthest_points(points, target)
+    else:
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+        kept = np.asarray(cloud.farthest_point_down_sample(target).points, dtype=np.float64)
     log.warning("reduced the cloud from %d to %d points (farthest-point sampling; "
                 "--points-target 0 keeps all)", n, len(kept))
     return kept, {**facts, "method": "farthest_point", "kept_points": len(kept)}
+
+
+def farthest_points(points: np.ndarray, target: int) -> np.ndarray:
+    """Farthest-point sampling from the first point, as Open3D's (used when it is missing):
+    each next point is the one farthest from those already kept; returned in input order."""
+    p = np.asarray(points, dtype=np.float64)
+    chosen = np.empty(target, dtype=np.int64)
+    chosen[0] = 0
+    nearest = np.full(len(p), np.inf)
+    for k in range(1, target):
+        d = p - p[chosen[k - 1]]
+        np.minimum(nearest, np.einsum("ij,ij->i", d, d), out=nearest)
+        chosen[k] = int(nearest.argmax())
+    return p[np.sort(chosen)]
 
 
 TEST_PAUSE = "IMG_CAPTURE_TEST_PAUSE"

@@ -120,3 +120,37 @@ def test_a_turntable_hole_is_spanned_flat_unless_disabled(tmp_path: Path, holed_
     assert np.ptp(meshes[False][moved][:, 2]) < np.ptp(over[:, 2])
     sag = {k: point_to_mesh(bottom, v, f).max() for k, v in meshes.items()}
     assert sag[False] < sag[True]
+
+
+def test_points_runs_without_open3d(tmp_path: Path) -> None:
+    """Open3D made unimportable in a fresh interpreter: the large cloud is still reduced (our
+    farthest-point sampling, the same points as Open3D's) and the report's distances come from
+    img_core's own exact query, which agrees with Open3D's."""
+    import subprocess
+    import sys
+
+    from capture.app import farthest_points, reduce_points
+
+    cloud = tmp_path / "big.ply"
+    d = np.random.default_rng(3).normal(size=(3000, 3))
+    points = d / np.linalg.norm(d, axis=1, keepdims=True) * [0.05, 0.04, 0.03]
+    write_points_ply(cloud, points)
+    np.testing.assert_array_equal(farthest_points(points, 400), reduce_points(points, 400)[0])
+    out = tmp_path / "out"
+    code = ("import sys; sys.modules['open3d'] = None\n"
+            "from capture.cli import main\n"
+            f"rc = main(['--points', {str(cloud)!r}, '-o', {str(out)!r}, '--ref-vertices', "
+            "'642', '--stages', 'global', '--epochs-scale', '0.05', '-q'])\n"
+            "assert 'open3d' not in sys.modules or sys.modules['open3d'] is None\n"
+            "sys.exit(rc)\n")
+    ran = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=False)
+    assert ran.returncode == 0, ran.stderr
+    report = json.loads((out / "report.json").read_text())
+    assert report["distances_by"].startswith("img_core.geometry.closest")
+    assert report["reduction"]["kept_points"] == 2500
+    v, f = read_mesh(out / "mesh.ply")
+    kept = farthest_points(points, 2500)
+    centre = 0.5 * (kept.min(0) + kept.max(0))
+    expected = point_to_mesh(kept - centre, v - centre, f).mean()
+    assert report["pm_distance_cloud_to_mesh"] == pytest.approx(expected, rel=0.01)
