@@ -175,9 +175,26 @@ def test_a_renamed_input_is_not_meshed_again(inputs, single, tmp_path: Path) -> 
     assert [r["name"] for r in data.rows] == ["same-egg"]
     assert (dataset / "items" / "same-egg" / "mesh.ply").read_bytes() == \
         single["egg"].read_bytes()
-    # Other settings are another mesh: computed again.
-    assert main(["--batch", str(renamed), "-o", str(dataset), *QUICK, "--seed", "1"]) == 0
-    assert _summary(dataset)["computed"] == 1
+
+
+def test_keys_follow_content_and_mesh_settings_only(tmp_path: Path) -> None:
+    from capture.batch.keys import content_digest, item_key, settings_of
+    from capture.cli import build_parser
+
+    a = tmp_path / "a.ply"
+    a.write_bytes(b"one")
+    args = build_parser().parse_args(["--batch", str(a), *QUICK])
+    key = item_key("cloud", content_digest(a), settings_of(args))
+    again = build_parser().parse_args(["--batch", str(a), *QUICK, "--threads", "1",
+                                       "--workers", "2", "-o", "elsewhere"])
+    assert item_key("cloud", content_digest(a), settings_of(again)) == key
+    for change in (["--seed", "1"], ["--epochs-scale", "0.04"], ["--ref-vertices", "2562"],
+                   ["--no-fill-holes"], ["--max-depth", "1.0"]):
+        other = build_parser().parse_args(["--batch", str(a), *QUICK, *change])
+        assert item_key("cloud", content_digest(a), settings_of(other)) != key, change
+    a.write_bytes(b"two")
+    assert item_key("cloud", content_digest(a), settings_of(args)) != key
+    assert content_digest(tmp_path / "gone.ply") == "missing"
 
 
 def test_an_interrupted_local_batch_resumes(inputs, single, tmp_path: Path) -> None:
@@ -201,9 +218,10 @@ def test_batch_on_a_ray_cluster(ray_cluster, inputs, single, tmp_path: Path) -> 
     assert _summary(dataset)["computed"] == 0
 
 
-def test_an_interrupted_ray_batch_resumes(inputs, single, tmp_path: Path) -> None:
-    pytest.importorskip("ray")
-    _check_interrupted_then_resumed(inputs, single, tmp_path / "dataset", ["--ray", "local"])
+def test_an_interrupted_ray_batch_resumes(ray_cluster, inputs, single, tmp_path: Path) -> None:
+    # The CLI in a subprocess joins the test's cluster by its address.
+    address = ray_cluster.get_runtime_context().gcs_address
+    _check_interrupted_then_resumed(inputs, single, tmp_path / "dataset", ["--ray", address])
 
 
 # -- the parts ----------------------------------------------------------------------------
