@@ -58,18 +58,24 @@ class DatasetWriter:
 
         self.root = check_outdir(root)
         self.items = self.root / ITEMS
+        self.last_commit = 0.0
+
+    def _ensure(self) -> None:
+        """Create the folders on the first write (a batch refused before any item leaves no
+        empty dataset behind)."""
         try:
             self.items.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise OutputError(f"cannot create dataset folder {self.root}: {exc.strerror}") \
                 from None
-        self.last_commit = 0.0
 
     # -- what is there -------------------------------------------------------------------
 
     def stored(self) -> dict[str, dict[str, Any]]:
         """Every item's entry on disk by name (an unreadable ``item.json`` counts as absent)."""
-        found = {}
+        found: dict[str, dict[str, Any]] = {}
+        if not self.items.is_dir():
+            return found
         for folder in sorted(self.items.iterdir()):
             path = folder / ITEM_FILE
             if folder.name.startswith(".") or not path.is_file():
@@ -100,6 +106,7 @@ class DatasetWriter:
 
     @contextlib.contextmanager
     def _staged(self, name: str) -> Iterator[Path]:
+        self._ensure()
         stage = Path(tempfile.mkdtemp(prefix=f".{name}.partial-", dir=self.items))
         try:
             yield stage
@@ -136,6 +143,7 @@ class DatasetWriter:
                ) -> int:
         """Rebuild ``vertices.npy``, ``faces.npy`` and the manifest from ``entries`` (manifest
         order; each done entry's arrays read from its item folder). Returns the row count."""
+        self._ensure()
         done = [e for e in entries if e["status"] == "done"]
         digests = {e.get("faces_digest") for e in done}
         if len(digests) > 1:

@@ -201,6 +201,37 @@ def test_an_interrupted_local_batch_resumes(inputs, single, tmp_path: Path) -> N
     _check_interrupted_then_resumed(inputs, single, tmp_path / "dataset", ["--workers", "2"])
 
 
+def _workers_of(pid: int) -> list[int]:
+    """Pids of the pool's worker processes under the driver ``pid`` (not its resource tracker)."""
+    found = []
+    for child in Path(f"/proc/{pid}/task/{pid}/children").read_text().split():
+        cmdline = Path(f"/proc/{child}/cmdline").read_bytes()
+        if b"spawn_main" in cmdline:
+            found.append(int(child))
+    return found
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
+def test_a_worker_killed_mid_item_costs_it_one_retry(inputs, single, tmp_path: Path) -> None:
+    dataset = tmp_path / "dataset"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "capture.cli", "--batch", str(inputs["egg"]), str(inputs["ball"]),
+         "-o", str(dataset), *QUICK, "--workers", "1"],
+        env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    workers: list[int] = []
+    while time.monotonic() < deadline and not workers and proc.poll() is None:
+        workers = _workers_of(proc.pid)
+        time.sleep(0.2)
+    assert workers, proc.communicate()
+    os.kill(workers[0], signal.SIGKILL)  # the OOM killer's way: no chance to clean up
+    _, stderr = proc.communicate(timeout=300)
+    assert proc.returncode == 0, stderr
+    rows = _manifest(dataset)
+    assert [(r["name"], r["status"]) for r in rows] == [("egg", "done"), ("ball", "done")]
+    assert (dataset / "items" / "egg" / "mesh.ply").read_bytes() == single["egg"].read_bytes()
+
+
 @pytest.fixture(scope="module")
 def ray_cluster():
     ray = pytest.importorskip("ray")
