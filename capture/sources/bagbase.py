@@ -5,11 +5,11 @@ from __future__ import annotations
 import abc
 import logging
 from collections import deque
-from collections.abc import Iterator
+from collections.abc import Collection, Iterator
 from dataclasses import dataclass
 from itertools import groupby
 from pathlib import Path
-from typing import ClassVar
+from typing import TYPE_CHECKING, ClassVar, Protocol
 
 import numpy as np
 
@@ -19,19 +19,46 @@ from capture.sources import rosmsg
 from capture.sources.baglayout import BagLayout, Topic, find_info, find_layout
 from capture.sources.base import FrameSource, SourceOptions
 
+if TYPE_CHECKING:
+    from rosbags.interfaces import Connection
+
 log = logging.getLogger(__name__)
 
 MATCH_TOLERANCE_NS = 50_000_000
 """Colour images and turntable angles within 50 ms of a depth image belong to it."""
 
 
+class BagReader(Protocol):
+    """What we use of a rosbags reader (``rosbags.rosbag1.Reader``, ``rosbags.rosbag2.Reader``)."""
+
+    @property
+    def connections(self) -> list[Connection]: ...
+
+    def open(self) -> None: ...
+
+    def close(self) -> None: ...
+
+    def messages(
+        self, connections: Collection[Connection] = ...
+    ) -> Iterator[tuple[Connection, int, bytes]]: ...
+
+
 @dataclass
 class _Near:
     """The latest colour images, turntable angles and frame metadata, as (bag time, value)."""
 
-    colors: deque
-    angles: deque
-    metadata: deque
+    colors: deque[tuple[int, bytes]]
+    angles: deque[tuple[int, float]]
+    metadata: deque[tuple[int, bytes]]
+
+
+@dataclass
+class _Counts:
+    """Frames emitted so far: the first one's stamp (ns), how many, how many with depth > 0."""
+
+    first_stamp: int | None = None
+    count: int = 0
+    valid: int = 0
 
 
 class BagSource(FrameSource):
@@ -42,8 +69,8 @@ class BagSource(FrameSource):
 
     def __init__(self, location: str | Path, options: SourceOptions | None = None) -> None:
         super().__init__(location, options)
-        self._reader = None
-        self._conns: dict[str, list] = {}
+        self._reader: BagReader | None = None
+        self._conns: dict[str, list[Connection]] = {}
         self.layout: BagLayout | None = None
         self.topics: list[Topic] = []
         self.intrinsics: Intrinsics | None = None
@@ -56,8 +83,27 @@ class BagSource(FrameSource):
         """Raise :class:`RecordingError` when ``path`` is plainly not this kind of bag."""
 
     @abc.abstractmethod
-    def _make_reader(self, path: Path):
+    def _make_reader(self, path: Path) -> BagReader:
         """A rosbags reader (not yet opened) for ``path``."""
+
+    # -- state set by open() --------------------------------------------------------------
+    @property
+    def _open_reader(self) -> BagReader:
+        if self._reader is None:
+            raise RecordingError(f"recording {self.where} is not open")
+        return self._reader
+
+    @property
+    def _layout(self) -> BagLayout:
+        if self.layout is None:
+            raise RecordingError(f"recording {self.where} is not open")
+        return self.layout
+
+    @property
+    def _intrinsics(self) -> Intrinsics:
+        if self.intrinsics is None:
+            raise RecordingError(f"no camera intrinsics read from {self.where}")
+        return self.intrinsics
 
     # -- opening --------------------------------------------------------------------------
     @property
@@ -101,16 +147,15 @@ class BagSource(FrameSource):
                 log.debug("closing %s: %s", self.location, err)
 
     def _discover(self) -> None:
-        conns = sorted(self._reader.connections, key=lambda c: c.topic)
+        conns = sorted(self._open_reader.connections, key=lambda c: c.topic)
         self._conns = {k: list(g) for k, g in groupby(conns, key=lambda c: c.topic)}
         self.topics = [
             Topic(name, cs[0].msgtype, sum(getattr(c, "msgcount", 0) for c in cs))
             for name, cs in self._conns.items()
         ]
-        self.layout = find_layout(
+        self.layout = lay = find_layout(
             self.topics, self._peek, self.ros2, self.options.depth_topic, self.where
         )
-        lay = self.layout
         self.intrinsics = rosmsg.parse_camera_info(
             self._first(lay.info), lay.info.msgtype, self.ros2
         )
@@ -130,7 +175,7 @@ class BagSource(FrameSource):
 
     def _color_registered(self) -> bool:
         """Colour is attached only when it is registered to depth (same size and camera)."""
-        lay = self.layout
+        lay = self._layout
         if lay.color is None:
             return False
         info = find_info(lay.color, self.topics)
@@ -140,7 +185,7 @@ class BagSource(FrameSource):
             color_k = rosmsg.parse_camera_info(self._first(info), info.msgtype, self.ros2)
         except RecordingError:
             return False
-        k = self.intrinsics
+        k = self._intrinsics
         same = (color_k.width, color_k.height) == (k.width, k.height) and np.allclose(
             [color_k.fx, color_k.fy, color_k.cx, color_k.cy], [k.fx, k.fy, k.cx, k.cy], rtol=1e-4
         )
@@ -148,15 +193,15 @@ class BagSource(FrameSource):
             log.info("colour topic %s is not registered to depth: not attached", lay.color.name)
         return bool(same)
 
-    def _peek(self, topic: Topic):
+    def _peek(self, topic: Topic) -> bytes | None:
         try:
-            for _, _, raw in self._reader.messages(connections=self._conns[topic.name]):
+            for _, _, raw in self._open_reader.messages(connections=self._conns[topic.name]):
                 return raw
         except Exception as err:
             raise RecordingError(f"truncated or damaged recording {self.where}: {err}") from None
         return None
 
-    def _first(self, topic: Topic):
+    def _first(self, topic: Topic) -> bytes:
         raw = self._peek(topic)
         if raw is None:
             raise RecordingError(f"topic {topic.name} in {self.where} has no messages")
@@ -173,7 +218,7 @@ class BagSource(FrameSource):
         out = super().describe()
         out["format"] = self.format_name
         if self.layout is not None:
-            lay, k = self.layout, self.intrinsics
+            lay, k = self.layout, self._intrinsics
             out.update(
                 layout=lay.kind,
                 depth_topic=lay.depth.name,
@@ -202,8 +247,8 @@ class BagSource(FrameSource):
             if opened_here:
                 self.close()
 
-    def _messages(self, conns) -> Iterator[tuple[object, int, object]]:
-        it = iter(self._reader.messages(connections=conns))
+    def _messages(self, conns: list[Connection]) -> Iterator[tuple[Connection, int, bytes]]:
+        it = iter(self._open_reader.messages(connections=conns))
         while True:
             try:
                 item = next(it)
@@ -216,9 +261,10 @@ class BagSource(FrameSource):
             yield item
 
     def _frames(self) -> Iterator[DepthFrame]:
-        lay = self.layout
+        lay = self._layout
         conns = list(self._conns[lay.depth.name])
         if self._color_ok:
+            assert lay.color is not None  # _color_registered() is False without a colour topic
             conns += self._conns[lay.color.name]
         if lay.angle is not None:
             conns += self._conns[lay.angle.name]
@@ -226,18 +272,18 @@ class BagSource(FrameSource):
             conns += self._conns[lay.metadata.name]
         limit = self.options.max_frames
         near = _Near(deque(maxlen=3), deque(maxlen=4), deque(maxlen=4))
-        pending: tuple[int, object] | None = None
-        state = {"first_stamp": None, "count": 0, "valid": 0}
+        pending: tuple[int, bytes] | None = None
+        state = _Counts()
         for conn, t, raw in self._messages(conns):
             if pending is not None and t > pending[0] + MATCH_TOLERANCE_NS:
                 yield self._emit(pending, near, state)
                 pending = None
-                if limit and state["count"] >= limit:
+                if limit and state.count >= limit:
                     return
             if conn.topic == lay.depth.name:
                 if pending is not None:
                     yield self._emit(pending, near, state)
-                    if limit and state["count"] >= limit:
+                    if limit and state.count >= limit:
                         return
                 pending = (t, raw)
             elif lay.color is not None and conn.topic == lay.color.name:
@@ -251,37 +297,40 @@ class BagSource(FrameSource):
                     log.warning("unreadable turntable angle on %s at %d ns", conn.topic, t)
         if pending is not None:
             yield self._emit(pending, near, state)
-        if state["count"] and not state["valid"]:
+        if state.count and not state.valid:
             raise RecordingError(
-                f"all {state['count']} depth frames in {self.where} are invalid "
+                f"all {state.count} depth frames in {self.where} are invalid "
                 "(no pixel with a depth > 0)"
             )
 
-    def _emit(self, pending, near: _Near, state) -> DepthFrame:
+    def _emit(self, pending: tuple[int, bytes], near: _Near, state: _Counts) -> DepthFrame:
         t, raw = pending
         stamp_md, unit_md = self._frame_metadata(near.metadata, t)
         depth, stamp, unit_used = self._decode_depth(raw, t, unit_md)
         stamp = stamp_md if stamp_md is not None else stamp
-        if state["first_stamp"] is None:
-            state["first_stamp"] = stamp
-        k = self.intrinsics
+        if state.first_stamp is None:
+            state.first_stamp = stamp
+        first_stamp = state.first_stamp
+        k = self._intrinsics
         if (k.width, k.height) != (depth.shape[1], depth.shape[0]):
             k = k.scaled(depth.shape[1], depth.shape[0])
-        index = state["count"]
-        state["count"] += 1
+        index = state.count
+        state.count += 1
         if np.any(depth > 0):
-            state["valid"] += 1
+            state.valid += 1
         return DepthFrame(
             depth=depth,
             intrinsics=k,
-            timestamp=(stamp - state["first_stamp"]) * 1e-9,
+            timestamp=(stamp - first_stamp) * 1e-9,
             index=index,
             color=self._match_color(near.colors, t, depth.shape),
             turntable_deg=_match_angle(near.angles, t),
-            meta={"topic": self.layout.depth.name, "depth_unit": unit_used, "bag_time_ns": t},
+            meta={"topic": self._layout.depth.name, "depth_unit": unit_used, "bag_time_ns": t},
         )
 
-    def _frame_metadata(self, metadata, t: int) -> tuple[int | None, float | None]:
+    def _frame_metadata(
+        self, metadata: deque[tuple[int, bytes]], t: int
+    ) -> tuple[int | None, float | None]:
         """(capture time ns, depth unit) from librealsense's metadata string written with the
         image at bag time ``t``; None for what it does not say.
 
@@ -298,15 +347,14 @@ class BagSource(FrameSource):
         return (None if ms is None else round(ms * 1e6)), (unit or None)
 
     def _decode_depth(
-        self, raw, t: int, unit_md: float | None = None
+        self, raw: bytes, t: int, unit_md: float | None = None
     ) -> tuple[np.ndarray, int, float | None]:
         """(metres, stamp ns, unit): the unit is the image's own (librealsense >= 2.49 ROS1),
         else its frame metadata's, else the recording's."""
-        lay = self.layout
-        topic = lay.depth
+        topic = self._layout.depth
         try:
             if topic.msgtype == rosmsg.RS_RAW_FRAME:
-                k = self.intrinsics
+                k = self._intrinsics
                 counts = np.frombuffer(raw, np.uint16, count=k.width * k.height)
                 pixels, stamp, units = counts.reshape(k.height, k.width), t, None
             elif topic.msgtype == rosmsg.COMPRESSED:
@@ -321,19 +369,24 @@ class BagSource(FrameSource):
             ) from None
         if pixels.ndim != 2:
             raise RecordingError(f"depth topic {topic.name} holds {pixels.shape} images, not HxW")
-        unit = _float32_clean(units or unit_md) if units or unit_md else self.depth_unit
+        given = units or unit_md
+        unit = _float32_clean(given) if given else self.depth_unit
         if pixels.dtype == np.uint16 and unit is None:
             unit = 0.001
         return rosmsg.depth_metres(pixels, unit or 1.0), stamp or t, unit
 
-    def _match_color(self, colors, t: int, shape) -> np.ndarray | None:
+    def _match_color(
+        self, colors: deque[tuple[int, bytes]], t: int, shape: tuple[int, ...]
+    ) -> np.ndarray | None:
         if not colors:
             return None
         tc, raw = min(colors, key=lambda c: abs(c[0] - t))
         if abs(tc - t) > MATCH_TOLERANCE_NS:
             return None
+        color = self._layout.color
+        assert color is not None  # colours are only collected from the colour topic
         try:
-            if self.layout.color.msgtype == rosmsg.COMPRESSED:
+            if color.msgtype == rosmsg.COMPRESSED:
                 rgb = rosmsg.decode_compressed(rosmsg.parse_compressed(raw, self.ros2))
             else:
                 msg = rosmsg.parse_image(raw, self.ros2)
@@ -344,7 +397,7 @@ class BagSource(FrameSource):
         return rgb if rgb.shape[:2] == tuple(shape) else None
 
 
-def _match_angle(angles, t: int) -> float | None:
+def _match_angle(angles: deque[tuple[int, float]], t: int) -> float | None:
     """Turntable angle at bag time ``t``: interpolated between neighbours, else the nearest."""
     if not angles:
         return None

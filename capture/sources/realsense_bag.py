@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from capture.errors import RecordingError
-from capture.sources.bagbase import BagSource
+from capture.sources.bagbase import BagReader, BagSource
 from capture.sources.base import register_source
 
 ROS1_MAGIC = b"#ROSBAG V2.0\n"
@@ -45,7 +45,7 @@ class RealSenseBagSource(BagSource):
         if head != ROS1_MAGIC:
             raise RecordingError(f"not a ROS1 bag: {path} does not start with '#ROSBAG V2.0'")
 
-    def _make_reader(self, path: Path):
+    def _make_reader(self, path: Path) -> BagReader:
         from rosbags.rosbag1 import Reader
 
         return Reader(path)

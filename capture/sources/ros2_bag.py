@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from capture.errors import RecordingError
-from capture.sources.bagbase import BagSource
+from capture.sources.bagbase import BagReader, BagSource
 from capture.sources.base import register_source
 
 _MAGIC = {".db3": b"SQLite format 3\0", ".mcap": b"\x89MCAP0\r\n"}
@@ -44,7 +44,7 @@ class Ros2BagSource(BagSource):
             kind = "sqlite3 (.db3)" if path.suffix.lower() == ".db3" else "MCAP"
             raise RecordingError(f"not a ROS2 bag: {path} is not an {kind} file")
 
-    def _make_reader(self, path: Path):
+    def _make_reader(self, path: Path) -> BagReader:
         from rosbags.rosbag2 import Reader
 
         return Reader(path)

@@ -28,6 +28,7 @@ import shutil
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -35,6 +36,11 @@ from capture.errors import CaptureError
 from capture.frames import DepthFrame, Intrinsics
 from capture.sources import rosmsg
 from capture.sources.baglayout import TURNTABLE_TOPIC
+
+if TYPE_CHECKING:
+    from rosbags.interfaces import Connection
+    from rosbags.rosbag1 import Writer as Ros1Writer
+    from rosbags.rosbag2 import Writer as Ros2Writer
 
 Progress = Callable[[str, int, int], None]
 
@@ -112,22 +118,23 @@ class BagSink:
             shutil.rmtree(self._tmpdir)
         self._tmpdir.mkdir(parents=True)
         self._tmp = self._tmpdir / self.path.name
+        self._writer: Ros1Writer | Ros2Writer
         if self.ros2:
-            from rosbags.rosbag2 import Writer
+            from rosbags.rosbag2 import Writer as Writer2
             from rosbags.rosbag2.enums import StoragePlugin
 
             plugin = StoragePlugin.MCAP if suffix == ".mcap" else StoragePlugin.SQLITE3
-            self._writer = Writer(self._tmp, version=9, storage_plugin=plugin)
+            self._writer = Writer2(self._tmp, version=9, storage_plugin=plugin)
         else:
-            from rosbags.rosbag1 import Writer
+            from rosbags.rosbag1 import Writer as Writer1
 
-            self._writer = Writer(self._tmp)
+            self._writer = writer1 = Writer1(self._tmp)
             if compression != "none":
-                self._writer.set_compression(Writer.CompressionFormat[compression.upper()])
+                writer1.set_compression(Writer1.CompressionFormat[compression.upper()])
             if compression == "lz4":
-                self._writer.compressor = _roslz4
+                writer1.compressor = _roslz4
         self._writer.open()
-        self._conns: dict[str, object] = {}
+        self._conns: dict[str, Connection] = {}
 
     def msg(self, msgtype: str, **fields):
         """A message object of the sink's typestore."""
@@ -144,8 +151,14 @@ class BagSink:
             if msgtype in self.store.types:
                 conn = self._writer.add_connection(topic, msgtype, typestore=self.store)
             elif self.ros2:  # an untyped payload, as librealsense's ROS2 recorder writes
+                from rosbags.rosbag2 import Writer as Writer2
+
+                assert isinstance(self._writer, Writer2)  # as __init__ made it for self.ros2
                 conn = self._writer.add_connection(topic, msgtype, msgdef="", rihs01=_NO_HASH)
             else:
+                from rosbags.rosbag1 import Writer as Writer1
+
+                assert isinstance(self._writer, Writer1)  # as __init__ made it for not self.ros2
                 conn = self._writer.add_connection(topic, msgtype, msgdef="", md5sum="*")
             self._conns[topic] = conn
         self._writer.write(conn, int(t_ns), data)
@@ -262,7 +275,8 @@ def write_recording(
     head = list(itertools.islice(it, 2))
     if not head:
         raise CaptureError("no frames to write")
-    unit = opts.depth_unit or head[0].meta.get("depth_unit") or 0.001
+    # meta holds what the source put there (a number); float() below checks it
+    unit: Any = opts.depth_unit or head[0].meta.get("depth_unit") or 0.001
     fps = _fps(head[0], head[1] if len(head) > 1 else None, opts)
     period_ns = round(1e9 / fps)
     sink = BagSink(path, opts.compression)
