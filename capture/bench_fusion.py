@@ -23,6 +23,7 @@ import importlib
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -75,14 +76,14 @@ class Case:
     pose_noise_deg: float = 0.0
     """Per-frame random rotation (1 sigma per axis, about the camera) added to the poses."""
     pose_noise_m: float = 0.0
-    scene: tuple[tuple[str, object], ...] = ()
+    scene: tuple[tuple[str, Any], ...] = ()
     """TurntableScene fields set on top of the command line's (views, size, seed)."""
     given_angles: tuple[float, ...] | None = None
     """Angles handed to fusion instead of the true ones (a first guess), one per frame."""
     source: str = "render"
     """"render" (in memory), "stanford" (the real scans) or "librealsense-bag" / "-db3"
     (rendered, written by librealsense, read back by our sources)."""
-    stanford: tuple[tuple[str, object], ...] = ()
+    stanford: tuple[tuple[str, Any], ...] = ()
     """:class:`~capture.synth.stanford.StanfordConfig` fields of a "stanford" case."""
 
     @property
@@ -149,10 +150,13 @@ def truth_distance(fused: FusedCloud, vertices: np.ndarray, faces: np.ndarray,
     to_world = first_pose @ np.linalg.inv(fused.transform)
     pts = fused.points @ to_world[:3, :3].T + to_world[:3, 3]
     scene = o3d.t.geometry.RaycastingScene()
+    # call-overload: Open3D's stub makes Tensor's dtype and device required; they default.
     scene.add_triangles(
-        o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32))
+        o3d.core.Tensor(vertices.astype(np.float32)),  # type: ignore[call-overload]
+        o3d.core.Tensor(faces.astype(np.uint32)),  # type: ignore[call-overload]
     )
-    return scene.compute_distance(o3d.core.Tensor(pts.astype(np.float32))).numpy()
+    query = o3d.core.Tensor(pts.astype(np.float32))  # type: ignore[call-overload]
+    return scene.compute_distance(query).numpy()
 
 
 def _shake(rng: np.random.Generator, deg: float, metres: float) -> np.ndarray:
@@ -192,7 +196,9 @@ class Recording:
     faces: np.ndarray
 
 
-def _render(case: Case, args: argparse.Namespace, mesh) -> tuple[Recording, TurntableScene]:
+def _render(
+    case: Case, args: argparse.Namespace, mesh: tuple[np.ndarray, np.ndarray]
+) -> tuple[Recording, TurntableScene]:
     scene = TurntableScene(
         views=args.views, width=args.width, height=args.height, sensor=case.sensor,
         occluder=case.occluder, color=False, seed=args.seed,
@@ -215,6 +221,7 @@ def _stanford(case: Case, args: argparse.Namespace, cache: dict) -> Recording:
                                          sensor=case.sensor, seed=args.seed)  # fmt: skip
         config = dataclasses.replace(config, **dict(case.stanford))
         rec = stanford.convert(args.data, config)
+        assert rec.scene.angles is not None  # convert() sets the fitted angles
         truths = zip(rec.frames, rec.scene.angles, rec.camera_to_object)
         frames = [dataclasses.replace(f, turntable_deg=a, pose=p) for f, a, p in truths]
         cache[key] = Recording(frames, rec.camera_to_object, rec.truth_vertices, rec.truth_faces)
@@ -269,13 +276,15 @@ def run_case(case: Case, args: argparse.Namespace, mesh: tuple[np.ndarray, np.nd
         # Given angles are a user's first guess (as --angles gives them), not a rig's record.
         config = FusionConfig(points_target=args.points,
                               trust_angles=case.given_angles is None)  # fmt: skip
-        fused = fuse(frames, config, true_poses=rec.poses)
+        fused = fuse(frames, config, true_poses=list(rec.poses))
     except FusionError as err:
         return {"case": case.name, "error": f"FusionError: {err}",
                 "fuse_s": time.perf_counter() - t0}  # fmt: skip
     fuse_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
     dist = truth_distance(fused, rec.vertices, rec.faces, rec.poses[fused.reference])
     errors = [v.rotation_error_deg for v in fused.views if v.rotation_error_deg is not None]
+    fitness = fused.figures["fitness_mean"]
+    assert isinstance(fitness, float)  # fuse() stores a float
     return {
         "case": case.name,
         "mode": fused.figures["mode"],
@@ -288,7 +297,7 @@ def run_case(case: Case, args: argparse.Namespace, mesh: tuple[np.ndarray, np.nd
         "p95_mm": 1e3 * float(np.percentile(dist, 95)),
         "rot_mean": float(np.mean(errors)),
         "rot_max": float(np.max(errors)),
-        "fitness": float(fused.figures["fitness_mean"]),
+        "fitness": fitness,
         "zmin_mm": 1e3 * float(fused.points[:, 2].min()),
         "warned": "warn" if fused.figures.get("warnings") else "-",
         "seconds": fused.figures["seconds"],

@@ -67,7 +67,8 @@ def run(case, args, mesh, cache) -> dict:
     rec = bench_fusion.recording(case, args, mesh, cache)
     frames = bench_fusion.strip(rec.frames, case, np.random.default_rng(args.seed))
     t0 = time.perf_counter()
-    fused = fuse(frames, FusionConfig(trust_angles=case.given_angles is None), true_poses=rec.poses)
+    config = FusionConfig(trust_angles=case.given_angles is None)
+    fused = fuse(frames, config, true_poses=list(rec.poses))
     fuse_s = time.perf_counter() - t0
     tv = _truth_in_output(fused, rec)
     t0 = time.perf_counter()
@@ -75,6 +76,7 @@ def run(case, args, mesh, cache) -> dict:
                                                                 args.epochs_scale),
                             seed=args.seed)  # fmt: skip
     mesh_s = time.perf_counter() - t0
+    assert fused.normals is not None  # FusionConfig.normals is on by default
     pv, pf = _poisson(fused.points, fused.normals)
     row = {"case": case.name, "fuse_s": fuse_s, "mesh_s": mesh_s,
            "cloud": 1e3 * float(metrics.point_to_mesh(fused.points, tv, rec.faces).mean())}
@@ -82,7 +84,9 @@ def run(case, args, mesh, cache) -> dict:
         row[name] = 1e3 * metrics.pm_distance(v, f, tv, rec.faces).value
         row[name + "_aligned"] = 1e3 * metrics.pm_distance(_aligned(v, tv, rec.faces), f, tv,
                                                            rec.faces).value  # fmt: skip
-    row["warnings"] = len(fused.figures.get("warnings", []))
+    warnings = fused.figures.get("warnings", [])
+    assert isinstance(warnings, list)  # fuse() stores a list
+    row["warnings"] = len(warnings)
     return row
 
 

@@ -61,9 +61,10 @@ def contradictions(
     scores high, where a nearest-neighbour overlap would not notice.
     """
     out = np.zeros(len(views))
-    if any(v.sight is None for v in views):
+    sights = [v.sight for v in views if v.sight is not None]
+    if len(sights) < len(views):
         return out
-    placed_views = [v.sight.moved(t) for v, t in zip(views, transforms)]
+    placed_views = [s.moved(t) for s, t in zip(sights, transforms)]
     for k, (v, t) in enumerate(zip(views, transforms)):
         pts = (v.reg_points @ t[:3, :3].T + t[:3, 3]).astype(np.float32)
         others = [j for j in range(len(views)) if j != k]

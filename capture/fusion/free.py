@@ -38,7 +38,8 @@ _POOR_SHARE = 0.6
 def _features(cloud, voxel: float):
     import open3d as o3d
 
-    return o3d.pipelines.registration.compute_fpfh_feature(
+    # Open3D's stub lacks the default of ``indices`` (all points), which its binding has.
+    return o3d.pipelines.registration.compute_fpfh_feature(  # type: ignore[call-arg]
         cloud, o3d.geometry.KDTreeSearchParamHybrid(radius=_FEATURE_RADIUS * voxel, max_nn=100)
     )
 
@@ -110,9 +111,9 @@ def release_views(
     transforms = [np.asarray(t, dtype=np.float64).copy() for t in transforms]
     share = overlaps(views, transforms, config.icp_distance)
     typical = float(np.median(share))
-    moved = []
-    for k in np.flatnonzero(share < _POOR_SHARE * typical):
-        k = int(k)
+    moved: list[int] = []
+    for poor in np.flatnonzero(share < _POOR_SHARE * typical):
+        k = int(poor)
         target = _merged(views, transforms, k)
         source = views[k].cloud().transform(transforms[k])
         fit = global_pair(source, target, config)

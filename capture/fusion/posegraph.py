@@ -182,9 +182,8 @@ def pose_graph_registration(
     n_views = len(views)
     clouds = [v.cloud() for v in views]
     scanner = _Scanner(views, plane, centre, config)
-    nominal = None
-    if all(v.turntable_deg is not None for v in views):
-        nominal = [float(v.turntable_deg) for v in views]
+    known = [v.turntable_deg for v in views if v.turntable_deg is not None]
+    nominal = [float(a) for a in known] if len(known) == n_views else None
     turns = _initial_turns(scanner, n_views, config, nominal)
     odometry: list[PairResult] = []
     for k in range(1, n_views):

@@ -201,7 +201,10 @@ def turntable_registration(
     axis_point = axis_from_motions(motions, plane, weights) if motions else None
     c = centre if axis_point is None else axis_point
     transforms = [rotation_about_axis(c, n, sign * _wrap(angles[0] - a)) for a in angles]
-    figures = {"turntable_pairs": len(pairs), "axis_from_icp": axis_point is not None}
+    figures: dict[str, object] = {
+        "turntable_pairs": len(pairs),
+        "axis_from_icp": axis_point is not None,
+    }
     return Registration(transforms, axis_point, sign, figures)
 
 

@@ -323,6 +323,7 @@ def axis_from_motions(
         w = w * (resid < scale)
         if w.sum() == 0:
             break
+    assert ab is not None  # the loop above ran
     return plane.from_2d(ab)
 
 

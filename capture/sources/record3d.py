@@ -188,8 +188,10 @@ def _color(jpg: bytes, shape: tuple[int, int]) -> np.ndarray | None:
     """The colour image resized to the depth size (same camera, so then registered)."""
     from PIL import Image
 
+    # Pillow sets Image.BILINEAR by setattr, invisible to mypy; pillow 9.0 has no Resampling
+    bilinear = Image.BILINEAR  # type: ignore[attr-defined]
     try:
         with Image.open(io.BytesIO(jpg)) as im:
-            return np.asarray(im.convert("RGB").resize((shape[1], shape[0]), Image.BILINEAR))
+            return np.asarray(im.convert("RGB").resize((shape[1], shape[0]), bilinear))
     except OSError:
         return None  # a broken preview image never stops a scan: colour is optional

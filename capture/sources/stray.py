@@ -22,7 +22,7 @@ import logging
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -113,10 +113,10 @@ def _is_number(text: str) -> bool:
 
 def rgb_size_for(k: np.ndarray, options: SourceOptions) -> tuple[int, int]:
     """The RGB image size ``k`` refers to (``extra["rgb_size"]`` or the nearest ARKit size)."""
-    given = options.extra.get("rgb_size")
+    given: Any = options.extra.get("rgb_size")  # anything: checked by the except below
     if given is not None:
         try:
-            w, h = (int(v) for v in given)  # type: ignore[union-attr]
+            w, h = (int(v) for v in given)
         except (TypeError, ValueError):
             raise RecordingError(f"rgb_size must be (width, height), got {given!r}") from None
         if w <= 0 or h <= 0:

@@ -37,7 +37,10 @@ def _jpeg(rgb: np.ndarray, size: tuple[int, int]) -> bytes:
     from PIL import Image
 
     buf = io.BytesIO()
-    Image.fromarray(rgb).resize(size, Image.BILINEAR).save(buf, format="JPEG", quality=85)
+    # Image.BILINEAR: Pillow sets these aliases by setattr, invisible to mypy; we support
+    # pillow 9.0, which has no Image.Resampling.
+    bilinear = Image.BILINEAR  # type: ignore[attr-defined]
+    Image.fromarray(rgb).resize(size, bilinear).save(buf, format="JPEG", quality=85)
     return buf.getvalue()
 
 

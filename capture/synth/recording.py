@@ -50,7 +50,7 @@ def load_mesh(spec: str | Path) -> tuple[np.ndarray, np.ndarray]:
         mesh = trimesh.load(path, force="mesh")
     except Exception as err:  # trimesh raises many types for unreadable files
         raise CaptureError(f"cannot read mesh {path}: {err}") from None
-    if len(mesh.faces) == 0:
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise CaptureError(f"mesh {path} has no triangles")
     return np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64)
 

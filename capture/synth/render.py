@@ -212,14 +212,22 @@ def _check_mesh(vertices: np.ndarray, faces: np.ndarray) -> None:
         raise CaptureError("mesh vertices must be finite and not all equal")
 
 
+def _tensor(array: np.ndarray):
+    """``o3d.core.Tensor(array)``, its dtype and device by default (Open3D's stub wrongly
+    makes them required)."""
+    import open3d as o3d
+
+    return o3d.core.Tensor(array)  # type: ignore[call-overload]
+
+
 def _raycasting_scene(parts: list[tuple[np.ndarray, np.ndarray]]):
     import open3d as o3d
 
     scene = o3d.t.geometry.RaycastingScene()
     ids = [
         scene.add_triangles(
-            o3d.core.Tensor(np.ascontiguousarray(v, dtype=np.float32)),
-            o3d.core.Tensor(np.ascontiguousarray(f, dtype=np.uint32)),
+            _tensor(np.ascontiguousarray(v, dtype=np.float32)),
+            _tensor(np.ascontiguousarray(f, dtype=np.uint32)),
         )
         for v, f in parts
     ]
@@ -227,10 +235,8 @@ def _raycasting_scene(parts: list[tuple[np.ndarray, np.ndarray]]):
 
 
 def _cast(scene, origin: np.ndarray, dirs: np.ndarray) -> dict[str, np.ndarray]:
-    import open3d as o3d
-
     rays = np.concatenate([np.broadcast_to(origin, dirs.shape), dirs], axis=-1)
-    hit = scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))
+    hit = scene.cast_rays(_tensor(rays.astype(np.float32)))
     return {k: hit[k].numpy() for k in ("t_hit", "geometry_ids", "primitive_normals")}
 
 

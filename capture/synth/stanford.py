@@ -46,6 +46,7 @@ import re
 import sys
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -266,7 +267,7 @@ class StanfordConfig:
     color: bool = True
     seconds_per_view: float = 0.5
     seed: int = 0
-    room: tuple[tuple[str, object], ...] = ()
+    room: tuple[tuple[str, Any], ...] = ()
     """Further :class:`TurntableScene` fields, e.g. ``(("wall_distance", 1.6),)`` to put the
     real scans in front of a wall (raise ``sensor.max_range`` to see it)."""
 
@@ -375,6 +376,8 @@ def registered_poses(
     cam_scanner = np.linalg.inv(world_to_object @ world_from_scan[0]) @ first
     poses = np.einsum("ij,njk,kl->nil", world_to_object, world_from_scan, cam_scanner)
     stand_from_camera = np.linalg.inv(camera_to_stand(scene))
+    if scene.angles is None:
+        raise CaptureError("registered_poses needs the scene's turntable angles")
     turns = np.stack([rot_z(float(a)) for a in scene.angles])
     disc = np.einsum("nij,jk,nkl->nil", poses, stand_from_camera, turns)
     return poses, disc, cam_scanner

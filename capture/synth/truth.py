@@ -128,6 +128,8 @@ def load_truth(recording: str | Path) -> TurntableTruth | None:
     try:
         doc = json.loads(poses.read_text())
         mesh = trimesh.load(ply, force="mesh", process=False)
+        if not isinstance(mesh, trimesh.Trimesh):
+            raise RecordingError(f"ground truth {ply} beside {recording} is not a mesh")
         frames = doc["frames"]
         return TurntableTruth(
             vertices=np.asarray(mesh.vertices, dtype=np.float64),
