@@ -23,6 +23,7 @@ from capture.fusion.backproject import (
 from capture.fusion.confidence import assess, contradictions
 from capture.fusion.config import FusionConfig
 from capture.fusion.free import free_registration, release_views
+from capture.fusion.glimpse import ViewGlimpse, spread, subsample, thumbnail
 from capture.fusion.merge import merge_views
 from capture.fusion.posegraph import pose_graph_registration
 from capture.fusion.refine import refine_rigid
@@ -99,6 +100,8 @@ class FusedCloud:
     frames_used: int
     figures: dict[str, object] = field(default_factory=dict)
     reference: int = 0
+    glimpses: tuple[ViewGlimpse, ...] = ()
+    """Each used view's pose and points, a few with depth and object mask (previews only)."""
 
 
 def _transform(points: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -213,6 +216,7 @@ class _Views:
         self.disc_points: list[np.ndarray] = []
         self.virtual = False
         self.disc_reach = 0.0
+        self.thumbs: list[tuple[np.ndarray, np.ndarray]] = []
 
     def _rays(self, frame: DepthFrame) -> np.ndarray:
         if self._ray_cache is None or self._ray_cache[0] != frame.intrinsics:
@@ -296,6 +300,7 @@ class _Views:
             ViewCloud(position, frame.index, pts, sights.astype(np.float32), reg_pts, reg_nrm,
                       initial, angle, sight)
         )  # fmt: skip
+        self.thumbs.append(thumbnail(depth, frame.intrinsics, pts, np.linalg.inv(initial)))
 
     def _disc_band(self) -> float:
         """Half-width (m) of the band about the plane whose pixels are taken as the disc's."""
@@ -661,6 +666,12 @@ def fuse(
         ViewRegistration(v.index, fit, rmse, err)
         for v, (fit, rmse), err in zip(views, quality, errors)
     ]
+    depth_views = spread(len(views))
+    glimpses = tuple(
+        ViewGlimpse(v.position, v.index, out @ f, subsample(_transform(v.points, m)),
+                    *(acc.thumbs[k] if k in depth_views else (None, None)))
+        for k, (v, m, f) in enumerate(zip(views, moved, finals))
+    )
     seconds["total"] = time.perf_counter() - start
     known = [e for e in errors if e is not None]
     figures: dict[str, object] = {
@@ -696,4 +707,5 @@ def fuse(
         frames_used=len(views),
         figures=figures,
         reference=views[0].position,
+        glimpses=glimpses,
     )
