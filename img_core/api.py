@@ -49,6 +49,22 @@ class StageResult:
 
 
 @dataclass(frozen=True)
+class MeshObserver:
+    """Watches the mesh while :func:`generate` trains, for a viewer: ``callback(stage, step,
+    vertices)`` with vertices (V, 3) in the input's units and frame, every ``every`` training
+    steps of global mapping (the sphere growing onto the object). It never changes the result.
+    """
+
+    callback: Callable[[str, int, np.ndarray], None]
+    every: int = 20
+    """Training steps between two looks (>= 1)."""
+
+    def __post_init__(self) -> None:
+        if self.every < 1:
+            raise InputError(f"observer every must be >= 1, got {self.every}")
+
+
+@dataclass(frozen=True)
 class Generation:
     """Everything ``generate`` produced; every stage's mesh shares ``faces``."""
 
@@ -160,11 +176,13 @@ def generate(
     seed: int = 0,
     device: str | torch.device = "auto",
     progress: Progress | None = None,
+    observer: MeshObserver | None = None,
 ) -> Generation:
     """Deform ``reference`` (default: 2,562-vertex icosphere) onto ``points`` (N, 3).
 
     Returns the mesh after each requested stage, in the units and frame of ``points``. The same
-    seed on the same hardware, thread count and device gives the same mesh.
+    seed on the same hardware, thread count and device gives the same mesh, with or without an
+    ``observer`` (:class:`MeshObserver`).
     """
     cfg = config or ImgConfig()
     names = check_stages(stages)
@@ -203,7 +221,9 @@ def generate(
         return fill.vertices, int(fill.filled.size), fill.hole_faces, {}
 
     t0 = time.perf_counter()
-    g = global_mapping(p, ref, cfg.global_map, cfg.sinkhorn, gen, dev, progress, low)
+    snapshot = None if observer is None else (
+        lambda step, v: observer.callback("global", step, norm.invert(v)), observer.every)
+    g = global_mapping(p, ref, cfg.global_map, cfg.sinkhorn, gen, dev, progress, low, snapshot)
     current, n_filled, holes, counted = filled(g.vertices, names[-1] == "global", None)
     results.append(
         StageResult(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,6 +19,10 @@ from img_core.training.optim import CosineDecay, adam
 from img_core.transport.sinkhorn import SinkhornConfig, SinkhornState, match
 
 log = logging.getLogger(__name__)
+
+Snapshot = Callable[[int, np.ndarray], None]
+"""Called as ``snapshot(step, vertices)`` with the mesh (V, 3), normalised frame, after a
+training step; it only looks (the mesh is evaluated without gradients, no random draw)."""
 
 
 @dataclass(frozen=True)
@@ -134,12 +139,14 @@ def global_mapping(
     device: torch.device,
     progress: Progress | None = None,
     hidden_dtype: torch.dtype | None = None,
+    snapshot: tuple[Snapshot, int] | None = None,
 ) -> GlobalResult:
     """Fit f1 so that f1(beta_1 * sphere samples) matches ``points`` (N, 3), normalised frame.
 
     Returns R1 = f1(beta_1 * V0). When the normal check fails (mean normal agreement <= 0), the
     network is re-initialised and retrained, at most ``config.max_restarts`` times.
-    ``hidden_dtype``: see :class:`BatchedMLP` (None: float32 throughout).
+    ``hidden_dtype``: see :class:`BatchedMLP` (None: float32 throughout). ``snapshot``: a
+    :data:`Snapshot` and N, to be shown the mesh every N training steps (a viewer's timeline).
     """
     if config.init not in ("ellipsoid", "random"):
         raise InputError(f"global init must be 'ellipsoid' or 'random', got {config.init!r}")
@@ -159,7 +166,7 @@ def global_mapping(
             _fit_ellipsoid(model, points, config, device)
         ok, loss, losses, agreement = _train(
             model, (early, samples), target, reference, ref_inputs, config, sinkhorn, device,
-            progress, generator,
+            progress, generator, snapshot,
         )
         if ok or restarts >= config.max_restarts:
             if not ok:
@@ -188,6 +195,7 @@ def _train(
     device: torch.device,
     progress: Progress | None,
     generator: torch.Generator,
+    snapshot: tuple[Snapshot, int] | None = None,
 ) -> tuple[bool, float, list[float], float]:
     opt = adam(model.parameters(), config.lr)
     sched = CosineDecay(opt, config.epochs, config.lr_final)
@@ -215,6 +223,8 @@ def _train(
         sched.step()
         if progress is not None:
             progress("global", epoch + 1, config.epochs)
+        if snapshot is not None and (epoch + 1) % snapshot[1] == 0:
+            snapshot[0](epoch + 1, _map_vertices(model, ref_inputs, device))
         if epoch + 1 == config.check_epochs:
             agreement = normal_agreement(
                 reference.vertices, _map_vertices(model, ref_inputs, device), reference.faces
