@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from capture.errors import CaptureError
+from capture.outputs.run_extras import rerun_of, write_run_preview
 from capture.progress import Bars
 
 log = logging.getLogger(__name__)
@@ -40,15 +41,20 @@ def mesh_points(points: np.ndarray, args: argparse.Namespace, progress: Bars):
 
     config = dataclasses.replace(img_core.ImgConfig(), precision=args.precision,
                                  holes=HoleConfig(enabled=args.fill_holes))
-    return img_core.generate(
+    reference, rerun = _reference(args), rerun_of(args)
+    generation = img_core.generate(
         points,
-        reference=_reference(args),
+        reference=reference,
         stages=args.stages.split(","),
         config=scaled_epochs(config, args.epochs_scale),
         seed=args.seed,
         device=args.device,
         progress=progress,
+        observer=None if rerun is None else rerun.observer(reference.faces),
     )
+    if rerun is not None:
+        rerun.stages(generation, points)
+    return generation
 
 
 def mesh_report(generation, points: np.ndarray) -> dict[str, object]:
@@ -173,6 +179,7 @@ def run_points(args: argparse.Namespace) -> int:
               **mesh_report(generation, points)}
     with atomic_outputs(args.output) as stage:
         write_mesh_outputs(stage, generation)
+        write_run_preview(stage, args, report, generation, points)
         pause_for_tests("writing")
         write_json(stage / "report.json", report)
     log.info("wrote %s", args.output)
@@ -205,14 +212,20 @@ def fuse_recording(location: str, args: argparse.Namespace, bars: Bars, frames=N
     angles = given_angles(getattr(args, "angles", None), getattr(args, "turn_step", None))
     truth = load_truth(location) if frames is None else None
     true_poses = None if truth is None else list(truth.camera_to_object)
+    rerun = rerun_of(args)
+    logged = (lambda f: f) if rerun is None else rerun.frames
     if frames is not None:
-        cloud = fuse(with_angles(frames, angles), config, bars, None)
+        cloud = fuse(logged(with_angles(frames, angles)), config, bars, None)
+        if rerun is not None:
+            rerun.fused(cloud)
         return cloud, {"source": "live"}, None
     options = SourceOptions(depth_topic=args.depth_topic, max_frames=args.max_frames)
     with open_source(location, options) as source:
         # sized: fusion's bar has a total
-        cloud = fuse(with_angles(source, angles), config, bars, true_poses)
+        cloud = fuse(logged(with_angles(source, angles)), config, bars, true_poses)
         described = source.describe()
+    if rerun is not None:
+        rerun.fused(cloud)
     return cloud, described, truth
 
 
@@ -285,6 +298,8 @@ def run_replay(args: argparse.Namespace, frames=None) -> int:
     with atomic_outputs(args.output) as stage:
         write_points_ply(stage / "cloud.ply", cloud.points, cloud.normals)
         write_mesh_outputs(stage, generation)
+        write_run_preview(stage, args, report, generation, cloud.points, cloud,
+                          truth_in_output_frame(args.truth, cloud, truth) if args.truth else None)
         pause_for_tests("writing")
         write_json(stage / "report.json", report)
     return 0
@@ -306,8 +321,10 @@ def run_live(args: argparse.Namespace) -> int:
     with open_source(args.camera, SourceOptions(max_frames=args.max_frames)) as camera:
         rig = open_rig(args.rig, sys.stderr, sys.stdin)
         try:
+            rerun = rerun_of(args)
             scan = run_live_scan(camera, rig, args.views, record=args.record, progress=bars,
-                                 settle_s=args.settle)
+                                 settle_s=args.settle,
+                                 on_frame=None if rerun is None else rerun.captured)
         finally:
             rig.close()
             bars.close()

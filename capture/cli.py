@@ -144,6 +144,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--record", metavar="PATH", help="also save the captured frames (.bag or .db3)"
     )
 
+    out = p.add_argument_group("pictures of the result")
+    out.add_argument("--no-preview", dest="preview", action="store_false",
+                     help="do not draw preview.png (the mesh and cloud coloured by their distance, "
+                     "each step's mesh, depth frames) in the output folder")
+    out.add_argument("--rerun", nargs="?", const="", metavar="FILE.rrd",
+                     help="log frames, poses, clouds and each step's meshes to a Rerun recording "
+                     "FILE.rrd, or to a spawned viewer without FILE (needs the rerun extra)")
+
     p.add_argument("-q", "--quiet", action="store_true",
                    help="no progress (bars on a terminal, a line per quarter of each step "
                    "otherwise)")
@@ -207,7 +215,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     retain_freed_memory()  # faster training steps; see img_core.runtime
     try:
-        return _run(args)
+        from capture.outputs.run_extras import run_extras
+
+        with run_extras(args):  # the --rerun log, kept only when the run completes
+            return _run(args)
     except (CaptureError, ImgError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

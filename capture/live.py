@@ -187,11 +187,13 @@ def run_live_scan(
     settle_s: float = 1.0,
     step_deg: float | None = None,
     sleep: Callable[[float], None] = time.sleep,
+    on_frame: Callable[[int, DepthFrame], None] | None = None,
 ) -> LiveScan:
     """Run :func:`scan` to the end (or to a rig/camera failure), recording to ``record``.
 
     Returns every view taken; ``LiveScan.error`` says why it stopped early. Errors other than
-    a device failure (bad arguments, a failing recording) propagate.
+    a device failure (bad arguments, a failing recording) propagate. ``on_frame(k, frame)``
+    sees each view as it is taken (a live viewer).
     """
     stream: Iterable[DepthFrame] = scan(camera, rig, views, progress, settle_s, step_deg, sleep)
     if record is not None:
@@ -201,6 +203,8 @@ def run_live_scan(
     try:
         for frame in stream:
             frames.append(frame)
+            if on_frame is not None:
+                on_frame(len(frames) - 1, frame)
     except ScanAbortedError as exc:
         error = exc
     recording = Path(record) if record is not None and frames else None
