@@ -304,8 +304,9 @@ def contact_sheet(thumbnails: list[np.ndarray], names: list[str],
 
 
 def write_png(path: str | Path, image: np.ndarray) -> None:
-    """Write (H, W, 3) uint8 ``image`` as a PNG at ``path``."""
-    Image.fromarray(np.asarray(image, dtype=np.uint8)).save(path, format="PNG", optimize=True)
+    """Write (H, W, 3) uint8 ``image`` as a PNG at ``path``: zlib's default level, without
+    Pillow's optimize pass (it costs more than drawing the sheet, for a few per cent)."""
+    Image.fromarray(np.asarray(image, dtype=np.uint8)).save(path, format="PNG", compress_level=6)
 
 
 def write_preview(path: str | Path, inputs: PreviewInputs) -> Sheet:

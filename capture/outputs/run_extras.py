@@ -51,10 +51,9 @@ def preview_inputs(args: argparse.Namespace, report: dict[str, Any], generation:
                    truth: tuple[np.ndarray, np.ndarray] | None = None) -> PreviewInputs:
     """A :class:`PreviewInputs` from a run's report, :class:`Generation`, cloud (N, 3) and,
     for recordings, its :class:`FusedCloud` and truth mesh in the output frame."""
+    # The run's seconds as the report has them: fusion (recordings) plus every iMG step.
     seconds = sum(float(s["seconds"]) for s in report.get("stages", []))
-    fusion = report.get("fusion", {}).get("seconds", {}) if isinstance(
-        report.get("fusion"), dict) else {}
-    seconds += float(fusion.get("total", 0.0))
+    seconds += float(report.get("fusion", {}).get("seconds", {}).get("total", 0.0))
     frames = () if fused is None else tuple(
         (g.depth, g.mask) for g in fused.glimpses if g.depth is not None)
     truth_pm = report.get("truth", {}).get("pm_distance_m") if truth is not None else None
