@@ -78,6 +78,12 @@ class RerunLog:
             self.rec.save(self.partial)
         self.rec.log("world", self.rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
 
+    def _at(self, timeline: str, sequence: int) -> None:
+        """Log what follows at ``sequence`` on ``timeline`` only (Rerun's times are sticky:
+        a replayed frame must not also sit at the last ``capture`` step)."""
+        self.rec.reset_time()
+        self.rec.set_time(timeline, sequence=sequence)
+
     def close(self, completed: bool) -> None:
         """Flush; move the file into place when ``completed``, else remove it."""
         self.rec.flush()
@@ -95,7 +101,7 @@ class RerunLog:
     def frame(self, position: int, frame: DepthFrame, timeline: str = "frame") -> None:
         """Log one depth frame with its pinhole camera at ``position`` on ``timeline``."""
         rr, k = self.rr, frame.intrinsics
-        self.rec.set_time(timeline, sequence=position)
+        self._at(timeline, sequence=position)
         self.rec.log("world/camera", rr.Pinhole(image_from_camera=k.matrix,
                                                 width=k.width, height=k.height))
         depth = np.nan_to_num(np.asarray(frame.depth, dtype=np.float32), nan=0.0)
@@ -113,7 +119,7 @@ class RerunLog:
         """Log a :class:`~capture.fusion.FusedCloud`: poses, views' points, cloud, turntable."""
         rr = self.rr
         for g in cloud.glimpses:
-            self.rec.set_time("frame", sequence=g.position)
+            self._at("frame", sequence=g.position)
             pose = np.asarray(g.camera_to_output)
             self.rec.log("world/camera", rr.Transform3D(translation=pose[:3, 3],
                                                         mat3x3=pose[:3, :3]))
@@ -141,7 +147,7 @@ class RerunLog:
                      static=True)
 
         def look(stage: str, step: int, vertices: np.ndarray) -> None:
-            self.rec.set_time(f"{stage}_step", sequence=step)
+            self._at(f"{stage}_step", sequence=step)
             self.rec.log("world/mesh/growing",
                          self.rr.Mesh3D.from_fields(vertex_positions=vertices))
 
@@ -157,7 +163,7 @@ class RerunLog:
         faces = np.asarray(generation.faces)
         for k, s in enumerate(generation.stages):
             to_cloud, _, vmax = distances(PreviewInputs(s.name, s.vertices, faces, cloud))
-            self.rec.set_time("stage", sequence=k)
+            self._at("stage", sequence=k)
             self.rec.log(f"world/mesh/{s.name}", self.rr.Mesh3D(
                 vertex_positions=s.vertices, triangle_indices=faces.astype(np.uint32),
                 vertex_normals=vertex_normals(s.vertices, faces),

@@ -145,3 +145,29 @@ def test_rerun_without_the_extra_says_how_to_install(
     assert capsys.readouterr().err.strip() == (
         "error: --rerun needs the rerun extra: pip install img-capture[rerun]")
     assert not (tmp_path / "out").exists()
+
+
+def test_live_logs_each_view_as_captured(tmp_path: Path) -> None:
+    from capture.sources.oak import write_depthai_recording
+    from capture.synth.render import render_turntable
+
+    v, f = blob()
+    camera = tmp_path / "oak.mcap"
+    write_depthai_recording(render_turntable(v, f, TurntableScene(views=8, width=256,
+                                                                  height=192, seed=3)), camera)
+    out, rrd = tmp_path / "out", tmp_path / "live.rrd"
+    rc = main(["--live", "--camera", str(camera), "--rig", "timed:90", "--settle", "0",
+               "--views", "8", "-o", str(out), "--rerun", str(rrd), "--ref-vertices", "642",
+               "--stages", "global", "--epochs-scale", "0.05", "-q"])
+    assert rc == 0
+    assert (out / "preview.png").is_file()
+    chunks = []
+    from rerun.chunk import RrdReader
+
+    for chunk in RrdReader(rrd).stream():
+        if chunk.entity_path == "/world/camera/depth":
+            chunks.append((chunk.timeline_names, chunk.num_rows))
+    captured = sum(n for names, n in chunks if "capture" in names)
+    replayed = sum(n for names, n in chunks if "frame" in names)
+    assert captured == 8 and replayed == 8
+    assert _entities(rrd)["/world/mesh/global"]["sizes"]["Mesh3D:vertex_positions"] == 642
