@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from capture.errors import CaptureError
+from capture.outputs.run_extras import preview_image, rerun_of
 from capture.progress import Bars
 
 log = logging.getLogger(__name__)
@@ -40,15 +41,20 @@ def mesh_points(points: np.ndarray, args: argparse.Namespace, progress: Bars):
 
     config = dataclasses.replace(img_core.ImgConfig(), precision=args.precision,
                                  holes=HoleConfig(enabled=args.fill_holes))
-    return img_core.generate(
+    reference, rerun = _reference(args), rerun_of(args)
+    generation = img_core.generate(
         points,
-        reference=_reference(args),
+        reference=reference,
         stages=args.stages.split(","),
         config=scaled_epochs(config, args.epochs_scale),
         seed=args.seed,
         device=args.device,
         progress=progress,
+        observer=None if rerun is None else rerun.observer(reference.faces),
     )
+    if rerun is not None:
+        rerun.stages(generation, points)
+    return generation
 
 
 def distance_measure():
@@ -194,6 +200,10 @@ class ItemOutputs:
     faces: np.ndarray
     meshes: list[tuple[str, np.ndarray]]
     cloud: tuple[np.ndarray, np.ndarray | None] | None = None
+    preview: np.ndarray | None = None
+    """preview.png's pixels (H, W, 3) uint8; None with ``--no-preview``."""
+    thumbnail: np.ndarray | None = None
+    """The final mesh's small render for a batch's contact sheet."""
 
     @property
     def vertices(self) -> np.ndarray:
@@ -210,14 +220,24 @@ def write_outputs(stage_dir: Path, outputs: ItemOutputs) -> None:
     write_mesh_ply(stage_dir / "mesh.ply", outputs.vertices, outputs.faces)
     for name, vertices in outputs.meshes[:-1]:
         write_mesh_ply(stage_dir / f"mesh_{name}.ply", vertices, outputs.faces)
+    if outputs.preview is not None:
+        from capture.outputs.preview import write_png
+        from capture.outputs.run_extras import PREVIEW
+
+        write_png(stage_dir / PREVIEW, outputs.preview)
     pause_for_tests("writing")
     write_json(stage_dir / "report.json", outputs.report)
 
 
-def _outputs(generation, report: dict[str, object], cloud=None) -> ItemOutputs:
+def _outputs(args: argparse.Namespace, generation, report: dict[str, object], points,
+             fused=None, truth=None) -> ItemOutputs:
+    """The run's outputs; the preview is drawn here, where the run's arrays still are."""
+    pictures = preview_image(args, report, generation, points, fused, truth)
     return ItemOutputs(report=report, faces=np.asarray(generation.faces),
                        meshes=[(s.name, np.asarray(s.vertices)) for s in generation.stages],
-                       cloud=cloud)
+                       cloud=None if fused is None else (fused.points, fused.normals),
+                       preview=pictures[0] if pictures else None,
+                       thumbnail=pictures[1] if pictures else None)
 
 
 def mesh_cloud_file(path: str | Path, args: argparse.Namespace, progress) -> ItemOutputs:
@@ -230,7 +250,7 @@ def mesh_cloud_file(path: str | Path, args: argparse.Namespace, progress) -> Ite
     generation = mesh_points(points, args, progress)
     report = {"mode": "points", "input": str(path), "reduction": reduction,
               **mesh_report(generation, points)}
-    return _outputs(generation, report)
+    return _outputs(args, generation, report, points)
 
 
 def run_points(args: argparse.Namespace) -> int:
@@ -274,14 +294,20 @@ def fuse_recording(location: str, args: argparse.Namespace, bars: Bars, frames=N
     angles = given_angles(getattr(args, "angles", None), getattr(args, "turn_step", None))
     truth = load_truth(location) if frames is None else None
     true_poses = None if truth is None else list(truth.camera_to_object)
+    rerun = rerun_of(args)
+    logged = (lambda f: f) if rerun is None else rerun.frames
     if frames is not None:
-        cloud = fuse(with_angles(frames, angles), config, bars, None)
+        cloud = fuse(logged(with_angles(frames, angles)), config, bars, None)
+        if rerun is not None:
+            rerun.fused(cloud)
         return cloud, {"source": "live"}, None
     options = SourceOptions(depth_topic=args.depth_topic, max_frames=args.max_frames)
     with open_source(location, options) as source:
         # sized: fusion's bar has a total
-        cloud = fuse(with_angles(source, angles), config, bars, true_poses)
+        cloud = fuse(logged(with_angles(source, angles)), config, bars, true_poses)
         described = source.describe()
+    if rerun is not None:
+        rerun.fused(cloud)
     return cloud, described, truth
 
 
@@ -349,7 +375,8 @@ def mesh_recording(location: str | None, args: argparse.Namespace, progress,
             warn(line)
     generation = mesh_points(cloud.points, args, progress)
     report = replay_report(cloud, described, generation, args, truth)
-    return _outputs(generation, report, cloud=(cloud.points, cloud.normals))
+    truth_mesh = truth_in_output_frame(args.truth, cloud, truth) if args.truth else None
+    return _outputs(args, generation, report, cloud.points, cloud, truth_mesh)
 
 
 def _stderr_warning(line: str) -> None:
@@ -388,8 +415,10 @@ def run_live(args: argparse.Namespace) -> int:
     with open_source(args.camera, SourceOptions(max_frames=args.max_frames)) as camera:
         rig = open_rig(args.rig, sys.stderr, sys.stdin)
         try:
+            rerun = rerun_of(args)
             scan = run_live_scan(camera, rig, args.views, record=args.record, progress=bars,
-                                 settle_s=args.settle)
+                                 settle_s=args.settle,
+                                 on_frame=None if rerun is None else rerun.captured)
         finally:
             rig.close()
             bars.close()

@@ -28,6 +28,8 @@ from img_core.dataset import FACES, ITEMS, MANIFEST, SUMMARY, VERTICES
 from img_core.errors import OutputError
 
 ITEM_FILE = "item.json"
+THUMBNAIL = "thumbnail.png"
+CONTACT_SHEET = "contact_sheet.png"
 ARRAYS = "arrays.npz"
 """Per item: the final mesh's vertices (float32) and faces, for stacking without a PLY reader."""
 
@@ -126,6 +128,10 @@ class DatasetWriter:
                 write_outputs(stage, outputs)
                 np.savez(stage / ARRAYS, vertices=np.asarray(outputs.vertices, np.float32),
                          faces=np.asarray(outputs.faces, np.int32))
+                if outputs.thumbnail is not None:
+                    from capture.outputs.preview import write_png
+
+                    write_png(stage / THUMBNAIL, outputs.thumbnail)
                 entry["faces_digest"] = _faces_digest(outputs.faces)
             (stage / ITEM_FILE).write_text(json.dumps(entry, indent=2) + "\n")
 
@@ -185,6 +191,12 @@ class DatasetWriter:
             path = self._tmp(MANIFEST)
             tmp.append((path, self.root / MANIFEST))
             path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+            if summary is not None and (sheet := self._contact_sheet(done)) is not None:
+                path = self._tmp(CONTACT_SHEET)
+                tmp.append((path, self.root / CONTACT_SHEET))
+                from capture.outputs.preview import write_png
+
+                write_png(path, sheet)
             if summary is not None:
                 path = self._tmp(SUMMARY)
                 tmp.append((path, self.root / SUMMARY))
@@ -201,6 +213,22 @@ class DatasetWriter:
                 source.unlink(missing_ok=True)
         self.last_commit = time.monotonic()
         return len(done)
+
+    def _contact_sheet(self, done: list[dict[str, Any]]) -> np.ndarray | None:
+        """Every done item's thumbnail (the final mesh coloured by its distance to the cloud)
+        in one grid, in row order; None when no item has one (``--no-preview``)."""
+        from PIL import Image
+
+        from capture.outputs.preview import contact_sheet
+
+        thumbs, names = [], []
+        for entry in done:
+            path = self.items / entry["name"] / THUMBNAIL
+            if path.is_file():
+                with Image.open(path) as image:
+                    thumbs.append(np.asarray(image.convert("RGB")))
+                names.append(entry["name"])
+        return contact_sheet(thumbs, names) if thumbs else None
 
     def _tmp(self, name: str) -> Path:
         # The name ends as the real one (.npy): np.save would append ".npy" otherwise.

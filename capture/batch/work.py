@@ -86,7 +86,7 @@ def warm_up() -> None:
 
 def _item_args(args: argparse.Namespace, item: BatchItem) -> argparse.Namespace:
     values = dict(vars(args))
-    values.update(points=None, replay=None, truth=None, quiet=True)
+    values.update(points=None, replay=None, truth=None, quiet=True, rerun=None, rerun_log=None)
     values["points" if item.kind == "cloud" else "replay"] = str(item.path)
     return argparse.Namespace(**values)
 
