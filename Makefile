@@ -15,7 +15,7 @@ test: lint
 	OMP_NUM_THREADS=$${OMP_NUM_THREADS:-1} $(PY) -m pytest
 
 # The lint step: style, the import layers of img_core (pyproject.toml [tool.importlinter]) and
-# its types (mypy, [tool.mypy]).
+# the types of img_core and capture (mypy, [tool.mypy]).
 lint: setup
 	$(PY) -m ruff check capture img_core tests
 	$(VENV)/bin/lint-imports

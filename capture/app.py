@@ -283,7 +283,7 @@ def fusion_config(args: argparse.Namespace):
     )
 
 
-def fuse_recording(location: str, args: argparse.Namespace, bars: Bars, frames=None):
+def fuse_recording(location: str | None, args: argparse.Namespace, bars: Bars, frames=None):
     """Read (or take) frames and fuse them; returns (FusedCloud, source description, truth)."""
     from capture.fusion import fuse
     from capture.scene_options import given_angles, with_angles
@@ -292,7 +292,7 @@ def fuse_recording(location: str, args: argparse.Namespace, bars: Bars, frames=N
 
     config = fusion_config(args)
     angles = given_angles(getattr(args, "angles", None), getattr(args, "turn_step", None))
-    truth = load_truth(location) if frames is None else None
+    truth = load_truth(location) if frames is None and location is not None else None
     true_poses = None if truth is None else list(truth.camera_to_object)
     rerun = rerun_of(args)
     logged = (lambda f: f) if rerun is None else rerun.frames
@@ -301,6 +301,8 @@ def fuse_recording(location: str, args: argparse.Namespace, bars: Bars, frames=N
         if rerun is not None:
             rerun.fused(cloud)
         return cloud, {"source": "live"}, None
+    if location is None:
+        raise CaptureError("no recording to replay")
     options = SourceOptions(depth_topic=args.depth_topic, max_frames=args.max_frames)
     with open_source(location, options) as source:
         # sized: fusion's bar has a total

@@ -14,6 +14,7 @@ import logging
 import queue
 import threading
 import time
+import typing
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -71,7 +72,8 @@ def _grabber(camera: Camera | FrameSource) -> Callable[[], DepthFrame]:
     grab = getattr(camera, "grab", None)
     if callable(grab):
         return grab
-    it = iter(camera)  # a replayed recording stands in for the camera: one frame per view
+    # A replayed recording stands in for the camera: one frame per view.
+    it = iter(typing.cast(FrameSource, camera))
 
     def next_frame() -> DepthFrame:
         try:

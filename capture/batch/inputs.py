@@ -102,11 +102,12 @@ def expand_inputs(inputs: list[str]) -> tuple[list[BatchItem], list[str]]:
                                    else "recording"))
         elif glob.has_magic(text):
             matches = sorted(Path(m) for m in glob.glob(text, recursive=True))  # noqa: PTH207 - a user's pattern, absolute or relative
-            usable = [(m, k) for m in matches if (k := _kind(m, recordings)) is not None]
+            usable = [(m, found) for m in matches
+                      if (found := _kind(m, recordings)) is not None]
             if not usable:
                 warnings.append(f"{text!r} matches no recording or cloud")
-            for m, k in usable:
-                add(m, k)
+            for m, found in usable:
+                add(m, found)
         else:
             add(path, "cloud" if path.suffix.lower() in POINT_SUFFIXES else "recording")
     if not chosen:

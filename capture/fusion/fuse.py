@@ -6,7 +6,7 @@ import itertools
 import logging
 import math
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence, Sized
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -265,8 +265,8 @@ class _Views:
             camera = initial[:3, 3]
         # Crop in the image first (heights are z times a per-pixel factor), loosely, so that
         # only object pixels are back-projected; the exact cut is made on averaged points.
-        n_cam = initial[:3, :3].T @ self.plane.normal
-        d_cam = float(self.plane.normal @ camera) + self.plane.offset
+        n_cam = initial[:3, :3].T @ self.turntable_plane.normal
+        d_cam = float(self.turntable_plane.normal @ camera) + self.turntable_plane.offset
         h_img = depth * (rays @ n_cam.astype(np.float32)) + np.float32(d_cam)
         with np.errstate(invalid="ignore"):
             keep = valid & (h_img > 0.5 * self.clearance) & (h_img < cfg.max_height)
@@ -275,9 +275,9 @@ class _Views:
             self._sample_disc(depth, frame, rays, disc_band)
         pts = _transform(backproject(depth, frame.intrinsics, rays=rays, mask=keep), initial)
         pts = _voxel(pts, cfg.view_voxel)
-        h = self.plane.heights(pts)
+        h = self.turntable_plane.heights(pts)
         pts = pts[(h > self.clearance) & (h < cfg.max_height)]
-        coords = self.plane.to_2d(pts)
+        coords = self.turntable_plane.to_2d(pts)
         if self.centre2d is not None:
             near = np.linalg.norm(coords - self.centre2d, axis=1) < cfg.max_radius
             pts, coords = pts[near], coords[near]
@@ -302,6 +302,20 @@ class _Views:
         )  # fmt: skip
         self.thumbs.append(thumbnail(depth, frame.intrinsics, pts, np.linalg.inv(initial)))
 
+    @property
+    def turntable_plane(self) -> Plane:
+        """The support plane: known from the first usable view on (see :meth:`add`)."""
+        if self.plane is None:
+            raise FusionError("no turntable plane was found in the views read")
+        return self.plane
+
+    @property
+    def disc_centre(self) -> np.ndarray:
+        """The object's footprint centre on the plane (2-D), known once a view held it."""
+        if self.centre2d is None:
+            raise FusionError("no object was found on the turntable in the views read")
+        return self.centre2d
+
     def _disc_band(self) -> float:
         """Half-width (m) of the band about the plane whose pixels are taken as the disc's."""
         return 2.5 * max(self.pixel_noise, _MIN_NOISE)
@@ -309,7 +323,7 @@ class _Views:
     def _sample_disc(self, depth, frame: DepthFrame, rays, band: np.ndarray) -> None:
         """Keep a sample of this view's disc pixels (a fixed camera sees the same disc plane)."""
         pts = backproject(depth, frame.intrinsics, rays=rays, mask=band).astype(np.float64)
-        reach = np.linalg.norm(self.plane.to_2d(pts) - self.centre2d, axis=1)
+        reach = np.linalg.norm(self.turntable_plane.to_2d(pts) - self.disc_centre, axis=1)
         pts = pts[reach < self.disc_reach]
         self.disc_points.append(sample_rows(pts, _DISC_SAMPLES))
 
@@ -322,8 +336,8 @@ class _Views:
         """
         pts = np.concatenate(self.disc_points) if self.disc_points else np.zeros((0, 3))
         if len(pts) < 100:
-            return self.plane
-        old = self.plane
+            return self.turntable_plane
+        old = self.turntable_plane
         for _ in range(2):
             normal, offset = fit_plane_lsq(pts)
             if normal @ old.normal < 0:
@@ -332,7 +346,7 @@ class _Views:
             pts = pts[np.abs(resid) < 2.5 * 1.4826 * float(np.median(np.abs(resid))) + 1e-5]
         rms = float(np.sqrt(np.mean((pts @ normal + offset) ** 2)))
         plane = Plane(normal=normal, offset=offset, noise=rms)
-        centre = old.from_2d(self.centre2d)
+        centre = old.from_2d(self.disc_centre)
         centre = centre - plane.heights(centre[None])[0] * plane.normal
         self.centre2d = plane.to_2d(centre[None])[0]
         self.plane = plane
@@ -351,23 +365,24 @@ class _Views:
         """
         cfg = self.config
         pts = _voxel(_transform(raw, initial), cfg.plane_voxel)
-        band = pts[np.abs(self.plane.heights(pts)) < cfg.level_window]
+        band = pts[np.abs(self.turntable_plane.heights(pts)) < cfg.level_window]
         if len(band) < 50:
             return initial
         plane, inliers = fit_plane(band, cfg.plane_distance, cfg.plane_iterations, initial[:3, 3])
         normal, offset = plane.normal, plane.offset
-        tilt_deg = math.degrees(math.acos(min(1.0, float(normal @ self.plane.normal))))
+        tilt_deg = math.degrees(math.acos(min(1.0, float(normal @ self.turntable_plane.normal))))
         if inliers.sum() < 50 or tilt_deg > cfg.level_max_deg:
             log.info("view's disc not found near the recorded pose (tilt %.1f deg)", tilt_deg)
             return initial
         near = band[inliers]
-        pivot = self.plane.from_2d(self.centre2d) if self.centre2d is not None else near.mean(0)
+        plane = self.turntable_plane
+        pivot = plane.from_2d(self.centre2d) if self.centre2d is not None else near.mean(0)
         pivot = pivot - (pivot @ normal + offset) * normal
-        tilt = rotation_between(normal, self.plane.normal)
+        tilt = rotation_between(normal, self.turntable_plane.normal)
         fix = np.eye(4)
         fix[:3, :3] = tilt
         fix[:3, 3] = pivot - tilt @ pivot
-        fix[:3, 3] -= (self.plane.heights(pivot[None])[0]) * self.plane.normal
+        fix[:3, 3] -= (self.turntable_plane.heights(pivot[None])[0]) * self.turntable_plane.normal
         return fix @ initial
 
     def _find_plane(
@@ -386,8 +401,8 @@ class _Views:
         self.plane = support.plane
         self.planes_seen = support.candidates
         self.first_hint = np.median(support.footprint, axis=0)
-        self.clearance = max(cfg.plane_clearance, 3.0 * self.plane.noise)
-        self.disc = disc_circle(self.plane.to_2d(support.inliers))
+        self.clearance = max(cfg.plane_clearance, 3.0 * self.turntable_plane.noise)
+        self.disc = disc_circle(self.turntable_plane.to_2d(support.inliers))
         # Single pixels' noise on the disc: 1.4826 MAD of their heights near the plane, around
         # the object only (a wall or the floor crossing the plane far away is no disc).
         # Single pixels' noise where the object stands, two ways, each erring high in its own
@@ -395,11 +410,11 @@ class _Views:
         # inflate it) and the image's second differences in inverse depth (slopes and edges
         # do). The smaller is kept.
         sample = pts[:: max(1, len(pts) // 50000)]
-        h = self.plane.heights(sample)
-        reach = np.linalg.norm(self.plane.to_2d(sample) - self.first_hint, axis=1)
+        h = self.turntable_plane.heights(sample)
+        reach = np.linalg.norm(self.turntable_plane.to_2d(sample) - self.first_hint, axis=1)
         radius = float(np.max(np.linalg.norm(support.footprint - self.first_hint, axis=1)))
         near = h[(np.abs(h) < 3.0 * cfg.plane_distance) & (reach < max(2.0 * radius, 0.05))]
-        stand = self.plane.from_2d(self.first_hint) - initial[:3, 3]
+        stand = self.turntable_plane.from_2d(self.first_hint) - initial[:3, 3]
         from_image = depth_noise(depth, valid, float(np.linalg.norm(stand)))
         from_disc = _robust_sigma(near)
         self.pixel_noise = min(from_disc, from_image) if from_image > 0 else from_disc
@@ -445,7 +460,7 @@ class _Views:
 
 
 def _register(acc: _Views, centre: np.ndarray, config: FusionConfig, progress) -> Registration:
-    views, plane = acc.views, acc.plane
+    views, plane = acc.views, acc.turntable_plane
     if len(views) < 2:
         return Registration([np.eye(4)], None, 0, {})
     if acc.mode == "turntable":
@@ -457,7 +472,8 @@ def _register(acc: _Views, centre: np.ndarray, config: FusionConfig, progress) -
         figures: dict[str, object] = {}
         if config.refine_poses and config.refine_iterations > 0:
             middle = np.mean(views[0].reg_points, axis=0)
-            transforms, figures = refine_rigid(views, transforms, middle, config)
+            transforms, refined = refine_rigid(views, transforms, middle, config)
+            figures.update(refined)
         axis = axis_from_motions([t @ v.initial for t, v in zip(transforms, views)], plane)
         return Registration(transforms, axis, 0, figures)
     return pose_graph_registration(views, plane, centre, config, progress=progress)
@@ -601,7 +617,7 @@ def fuse(
         FusionError: no frames, no valid depth, too few object points, bad ``true_poses``.
     """
     config = config or FusionConfig()
-    total = len(frames) if hasattr(frames, "__len__") else 0
+    total = len(frames) if isinstance(frames, Sized) else 0
     acc = _Views(config)
     seconds: dict[str, float] = {}
     start = time.perf_counter()
@@ -621,10 +637,10 @@ def fuse(
             f"too few object points in every one of {read} frames after removing the turntable "
             f"plane and clutter (< {config.min_view_points} per view)"
         )
-    plane = acc.plane if acc.mode == "poses" else acc.level_disc()
+    plane = acc.turntable_plane if acc.mode == "poses" else acc.level_disc()
     views = acc.views
     config = acc.config  # adapted to the noise seen on the disc
-    centre = plane.from_2d(acc.centre2d)
+    centre = plane.from_2d(acc.disc_centre)
 
     t0 = time.perf_counter()
     registration = _register(acc, centre, config, progress)
@@ -646,12 +662,12 @@ def fuse(
 
     t0 = time.perf_counter()
     moved = [out @ t for t in registration.transforms]
-    sights = [v.sight.moved(m) if v.sight is not None else None for v, m in zip(views, moved)]
+    sights = [v.sight.moved(m) for v, m in zip(views, moved) if v.sight is not None]
     points, normals, counts = merge_views(
         [_transform(v.points, m) for v, m in zip(views, moved)],
         [v.sights @ m[:3, :3].T.astype(np.float32) for v, m in zip(views, moved)],
         config,
-        sights if all(s is not None for s in sights) else None,
+        sights if len(sights) == len(views) else None,
     )
     seconds["merge"] = time.perf_counter() - t0
     if len(points) < MIN_POINTS:

@@ -177,7 +177,8 @@ def _depth_image(depth: np.ndarray, mask: np.ndarray, width: int) -> np.ndarray:
     rgb[m] = 0.45 * rgb[m] + 0.55 * np.array([1.0, 0.55, 0.1])
     img = Image.fromarray((rgb * 255).astype(np.uint8))
     height = max(1, round(width * d.shape[0] / d.shape[1]))
-    return np.asarray(img.resize((width, height), Image.NEAREST))
+    # Image.NEAREST: set at runtime where mypy cannot see it (Resampling needs pillow >= 9.1).
+    return np.asarray(img.resize((width, height), Image.NEAREST))  # type: ignore[attr-defined]
 
 
 def sheet_size(inputs: PreviewInputs) -> tuple[int, int]:

@@ -78,14 +78,15 @@ def render_mesh(vertices: np.ndarray, faces: np.ndarray, colours: np.ndarray, vi
 
     right, up, forward = _axes(view)
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, dtype=np.float32)),
-                        o3d.core.Tensor(np.asarray(faces, dtype=np.uint32)))
+    # Open3D's stubs make Tensor's dtype and device required; they are optional.
+    scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, dtype=np.float32)),  # type: ignore[call-overload]
+                        o3d.core.Tensor(np.asarray(faces, dtype=np.uint32)))  # type: ignore[call-overload]
     s = (np.arange(size) + 0.5) / size * 2.0 - 1.0
     gx, gy = np.meshgrid(s * framing.half, -s * framing.half)
     origins = (framing.centre + gx[..., None] * right + gy[..., None] * up
                - 4.0 * framing.half * forward)
     rays = np.concatenate([origins, np.broadcast_to(forward, origins.shape)], axis=-1)
-    hit = scene.cast_rays(o3d.core.Tensor(rays.reshape(-1, 6).astype(np.float32)))
+    hit = scene.cast_rays(o3d.core.Tensor(rays.reshape(-1, 6).astype(np.float32)))  # type: ignore[call-overload]
     t = hit["t_hit"].numpy()
     seen = np.isfinite(t)
     ids = hit["primitive_ids"].numpy()[seen].astype(np.int64)

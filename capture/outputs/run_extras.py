@@ -74,6 +74,11 @@ def preview_image(args: argparse.Namespace, report: dict[str, Any], generation: 
     ``--no-preview`` (drawn where the run's arrays are, written with the other outputs)."""
     if not getattr(args, "preview", True):
         return None
+    try:
+        import open3d  # noqa: F401 - the meshes are ray cast with it
+    except ImportError:
+        log.warning("preview.png not drawn: drawing meshes needs Open3D, which is not installed")
+        return None
     from capture.outputs.preview import render_sheet, thumbnail
 
     t0 = time.perf_counter()
