@@ -78,6 +78,9 @@ class DatasetWriter:
         found: dict[str, dict[str, Any]] = {}
         if not self.items.is_dir():
             return found
+        for left in self.items.glob(".*.*-*"):  # a killed run's staging or replaced folder
+            if left.is_dir() and (".partial-" in left.name or ".old-" in left.name):
+                shutil.rmtree(left, ignore_errors=True)
         for folder in sorted(self.items.iterdir()):
             path = folder / ITEM_FILE
             if folder.name.startswith(".") or not path.is_file():

@@ -166,6 +166,11 @@ def run_batch(args: argparse.Namespace, warn=None) -> int:
     except KeyboardInterrupt:
         if pool is not None:
             pool.stop()
+        # An item whose folder was swapped in just as Ctrl-C came is done on disk: count it.
+        for name, old in writer.stored().items():
+            if name in entries and entries[name]["status"] == "pending" and \
+                    old.get("key") == entries[name]["key"]:
+                entries[name] = old
         rows = writer.commit(ordered(), _summary(ordered(), results, pool,
                                                  time.perf_counter() - t0, reused))
         raise BatchInterrupted(f"interrupted; {args.output} holds the {rows} items finished "

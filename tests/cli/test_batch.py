@@ -96,6 +96,11 @@ def _check_dataset(dataset: Path, single: dict[str, Path]) -> None:
         assert rows[i]["points"] > 100 and rows[i]["cloud_to_mesh_mean"] > 0
     assert (dataset / "items" / "scan" / "cloud.ply").is_file()
     assert "turntable" in rows[2]["frame"]
+    from PIL import Image
+
+    with Image.open(dataset / "contact_sheet.png") as sheet:  # one thumbnail per done item
+        assert sheet.width >= 2 * 96 and np.asarray(sheet).std() > 10
+    assert all((dataset / "items" / n / "preview.png").is_file() for n in ("egg", "ball", "scan"))
 
 
 def _batch(inputs: dict[str, Path], dataset: Path, *extra: str) -> list[str]:
