@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing
+import os
 import signal
+import sys
 from collections.abc import Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -22,9 +24,25 @@ _STATE: WorkerState | None = None
 """The worker process's own state (set by :func:`_start`; only ever inside a worker)."""
 
 
+def _die_with_the_driver() -> None:
+    """Linux: have the kernel kill this worker when the driver dies (killed, or a crash), so
+    that no orphan goes on meshing for minutes; elsewhere the worker ends after its item."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # 1: PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() == 1:  # the driver died before the request took effect
+        os._exit(1)
+
+
 def _start(args: argparse.Namespace, threads: int) -> None:
     global _STATE
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _die_with_the_driver()
     _STATE = start_worker(args, threads)
 
 
