@@ -48,7 +48,29 @@ def held_interrupts() -> Iterator[None]:
         signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
-def _faces_digest(faces: np.ndarray) -> str:
+def stage_item(items: Path, name: str, outputs) -> Path:
+    """Write one item's outputs (:class:`capture.app.ItemOutputs`) into a new staging folder
+    under ``items`` and return it; the driver adds ``item.json`` and swaps it in. Local
+    workers call this themselves, so that only a small result crosses the process pipe (a
+    worker stopped mid-send of a large one could leave a partial message that blocks the
+    pool for good)."""
+    from capture.app import write_outputs
+    from capture.outputs.preview import write_png
+
+    stage = Path(tempfile.mkdtemp(prefix=f".{name}.partial-", dir=items))
+    try:
+        write_outputs(stage, outputs)
+        np.savez(stage / ARRAYS, vertices=np.asarray(outputs.vertices, np.float32),
+                 faces=np.asarray(outputs.faces, np.int32))
+        if outputs.thumbnail is not None:
+            write_png(stage / THUMBNAIL, outputs.thumbnail)
+    except BaseException:
+        shutil.rmtree(stage, ignore_errors=True)
+        raise
+    return stage
+
+
+def faces_digest(faces: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(faces, dtype="<i4").tobytes()).hexdigest()[:16]
 
 
@@ -62,7 +84,7 @@ class DatasetWriter:
         self.items = self.root / ITEMS
         self.last_commit = 0.0
 
-    def _ensure(self) -> None:
+    def ensure(self) -> None:
         """Create the folders on the first write (a batch refused before any item leaves no
         empty dataset behind)."""
         try:
@@ -78,9 +100,7 @@ class DatasetWriter:
         found: dict[str, dict[str, Any]] = {}
         if not self.items.is_dir():
             return found
-        for left in self.items.glob(".*.*-*"):  # a killed run's staging or replaced folder
-            if left.is_dir() and (".partial-" in left.name or ".old-" in left.name):
-                shutil.rmtree(left, ignore_errors=True)
+        self.clear_staging()
         for folder in sorted(self.items.iterdir()):
             path = folder / ITEM_FILE
             if folder.name.startswith(".") or not path.is_file():
@@ -110,9 +130,10 @@ class DatasetWriter:
             shutil.rmtree(old, ignore_errors=True)
 
     @contextlib.contextmanager
-    def _staged(self, name: str) -> Iterator[Path]:
-        self._ensure()
-        stage = Path(tempfile.mkdtemp(prefix=f".{name}.partial-", dir=self.items))
+    def _staged(self, name: str, stage: Path | None = None) -> Iterator[Path]:
+        self.ensure()
+        if stage is None:
+            stage = Path(tempfile.mkdtemp(prefix=f".{name}.partial-", dir=self.items))
         try:
             yield stage
             self._swap_in(stage, name)
@@ -122,21 +143,23 @@ class DatasetWriter:
         finally:
             shutil.rmtree(stage, ignore_errors=True)
 
-    def write_item(self, entry: dict[str, Any], outputs=None) -> None:
-        """Write one finished item: its outputs (when done) and ``item.json`` last."""
-        from capture.app import write_outputs
-
-        with self._staged(entry["name"]) as stage:
-            if outputs is not None:
-                write_outputs(stage, outputs)
-                np.savez(stage / ARRAYS, vertices=np.asarray(outputs.vertices, np.float32),
-                         faces=np.asarray(outputs.faces, np.int32))
-                if outputs.thumbnail is not None:
-                    from capture.outputs.preview import write_png
-
-                    write_png(stage / THUMBNAIL, outputs.thumbnail)
-                entry["faces_digest"] = _faces_digest(outputs.faces)
+    def write_item(self, entry: dict[str, Any], outputs=None, staged: Path | None = None
+                   ) -> None:
+        """Write one finished item, ``item.json`` last: its outputs (sent back by a Ray
+        actor), or the folder a local worker ``staged``, or nothing but the entry (failed)."""
+        self.ensure()
+        if staged is None and outputs is not None:
+            staged = stage_item(self.items, entry["name"], outputs)
+        with self._staged(entry["name"], staged) as stage:
             (stage / ITEM_FILE).write_text(json.dumps(entry, indent=2) + "\n")
+
+    def clear_staging(self) -> None:
+        """Remove staging and replaced folders left by stopped workers or a killed run."""
+        if not self.items.is_dir():
+            return
+        for left in self.items.glob(".*.*-*"):
+            if left.is_dir() and (".partial-" in left.name or ".old-" in left.name):
+                shutil.rmtree(left, ignore_errors=True)
 
     def copy_item(self, source: str, entry: dict[str, Any]) -> None:
         """An item done under another name (same content and settings): copied, not meshed."""
@@ -152,7 +175,7 @@ class DatasetWriter:
                ) -> int:
         """Rebuild ``vertices.npy``, ``faces.npy`` and the manifest from ``entries`` (manifest
         order; each done entry's arrays read from its item folder). Returns the row count."""
-        self._ensure()
+        self.ensure()
         done = [e for e in entries if e["status"] == "done"]
         digests = {e.get("faces_digest") for e in done}
         if len(digests) > 1:

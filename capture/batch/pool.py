@@ -16,6 +16,7 @@ import sys
 from collections.abc import Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
+from pathlib import Path
 
 from capture.batch.inputs import BatchItem
 from capture.batch.work import ItemResult, WorkerState, mesh_item, start_worker
@@ -46,16 +47,18 @@ def _start(args: argparse.Namespace, threads: int) -> None:
     _STATE = start_worker(args, threads)
 
 
-def _mesh(item: BatchItem) -> tuple[ItemResult, float]:
+def _mesh(item: BatchItem, stage_in: Path) -> tuple[ItemResult, float]:
     assert _STATE is not None
-    return mesh_item(_STATE, item), _STATE.warm_seconds
+    return mesh_item(_STATE, item, stage_in), _STATE.warm_seconds
 
 
 class LocalPool:
     """``workers`` processes of ``threads`` torch threads each."""
 
-    def __init__(self, args: argparse.Namespace, workers: int, threads: int) -> None:
+    def __init__(self, args: argparse.Namespace, workers: int, threads: int,
+                 stage_in: Path) -> None:
         self.args = args
+        self.stage_in = stage_in
         self.workers = workers
         self.threads = threads
         self.warm_seconds: dict[str, float] = {}
@@ -76,7 +79,7 @@ class LocalPool:
         while waiting or flying:
             while waiting and len(flying) < self.workers:
                 item = waiting.pop()
-                flying[pool.submit(_mesh, item)] = item
+                flying[pool.submit(_mesh, item, self.stage_in)] = item
             finished, _ = wait(flying, return_when=FIRST_COMPLETED)
             broken = []
             for future in finished:

@@ -10,6 +10,7 @@ import os
 import statistics
 import time
 from datetime import datetime, timezone
+from pathlib import Path
 from typing import Any
 
 from capture.batch.dataset import DatasetWriter
@@ -58,16 +59,7 @@ def _finished(entry: dict[str, Any], result: ItemResult) -> dict[str, Any]:
              "seconds": round(result.seconds, 3), "worker": result.worker,
              "first_on_worker": result.first,
              "finished": datetime.now(timezone.utc).isoformat(timespec="seconds")}
-    outputs = result.outputs
-    if outputs is not None:
-        report: dict[str, Any] = outputs.report  # type: ignore[attr-defined]
-        entry.update(
-            points=report.get("input_points"),
-            vertices=report.get("reference_vertices"),
-            cloud_to_mesh_mean=report.get("pm_distance_cloud_to_mesh"),
-            self_intersections=report["stages"][-1].get("self_intersections"),
-            frame=report.get("frame", "the input cloud's frame and units"),
-            warnings=result.extra.get("warnings", []))
+    entry.update(result.fields)
     return entry
 
 
@@ -90,7 +82,7 @@ def _summary(entries: list[dict[str, Any]], results: list[ItemResult], pool, wal
     }
 
 
-def _pool(args: argparse.Namespace, todo: int):
+def _pool(args: argparse.Namespace, todo: int, writer: DatasetWriter):
     available = cores()
     if args.ray:
         from capture.batch.ray_pool import RayPool
@@ -105,7 +97,8 @@ def _pool(args: argparse.Namespace, todo: int):
     threads, warning = plan_threads(workers, args.threads, available)
     if warning:
         log.warning(warning)
-    return LocalPool(args, workers, threads)
+    writer.ensure()
+    return LocalPool(args, workers, threads, writer.items)
 
 
 def run_batch(args: argparse.Namespace, warn=None) -> int:
@@ -151,10 +144,11 @@ def run_batch(args: argparse.Namespace, warn=None) -> int:
     pool = None
     try:
         if todo:
-            pool = _pool(args, len(todo))
+            pool = _pool(args, len(todo), writer)
             for result in pool.run(todo):
                 entry = _finished(entries[result.name], result)
-                writer.write_item(entry, result.outputs)
+                writer.write_item(entry, result.outputs,
+                                  Path(result.staged) if result.staged else None)
                 entries[result.name] = entry
                 results.append(result)
                 bar.step(failed=result.status == "failed", line=(
@@ -166,6 +160,7 @@ def run_batch(args: argparse.Namespace, warn=None) -> int:
     except KeyboardInterrupt:
         if pool is not None:
             pool.stop()
+        writer.clear_staging()
         # An item whose folder was swapped in just as Ctrl-C came is done on disk: count it.
         for name, old in writer.stored().items():
             if name in entries and entries[name]["status"] == "pending" and \

@@ -12,6 +12,7 @@ import os
 import time
 import traceback
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from capture.batch.inputs import BatchItem
 from capture.errors import CaptureError
@@ -33,7 +34,10 @@ class ItemResult:
     worker: str
     error: str | None = None
     outputs: object | None = None
-    extra: dict[str, object] = field(default_factory=dict)
+    fields: dict[str, object] = field(default_factory=dict)
+    """The manifest's figures of a done item (points, distance, ...): small, always sent."""
+    staged: str | None = None
+    """The staging folder a local worker wrote the outputs to (then ``outputs`` is None)."""
 
 
 @dataclass
@@ -95,8 +99,28 @@ def _quiet(task: str, done: int, total: int) -> None:
     """Per-item progress is not shown: the batch's bar counts items."""
 
 
-def mesh_item(state: WorkerState, item: BatchItem) -> ItemResult:
-    """Mesh one item; a bad input (or any failure but an interrupt) is a failed result."""
+def manifest_fields(outputs, warnings: list[str]) -> dict[str, object]:
+    """A done item's figures for its manifest row, from its report."""
+    from capture.batch.dataset import faces_digest
+
+    report = outputs.report
+    return {
+        "points": report.get("input_points"),
+        "vertices": report.get("reference_vertices"),
+        "cloud_to_mesh_mean": report.get("pm_distance_cloud_to_mesh"),
+        "self_intersections": report["stages"][-1].get("self_intersections"),
+        "frame": report.get("frame", "the input cloud's frame and units"),
+        "warnings": [w[:300] for w in warnings[:5]],
+        "faces_digest": faces_digest(outputs.faces),
+    }
+
+
+def mesh_item(state: WorkerState, item: BatchItem, stage_in: Path | None = None
+              ) -> ItemResult:
+    """Mesh one item; a bad input (or any failure but an interrupt) is a failed result.
+
+    With ``stage_in`` (the dataset's items folder, on a local pool) the outputs are written
+    to a staging folder there and only the small result is returned."""
     from capture import app
 
     first = state.items_done == 0
@@ -122,5 +146,12 @@ def mesh_item(state: WorkerState, item: BatchItem) -> ItemResult:
         line = f"internal error: {type(exc).__name__}: {exc}".splitlines()[0]
         return ItemResult(item.name, "failed", time.perf_counter() - t0, first, worker,
                           error=line)
+    fields = manifest_fields(outputs, warnings)
+    if stage_in is not None:
+        from capture.batch.dataset import stage_item
+
+        staged = stage_item(stage_in, item.name, outputs)
+        return ItemResult(item.name, "done", time.perf_counter() - t0, first, worker,
+                          fields=fields, staged=str(staged))
     return ItemResult(item.name, "done", time.perf_counter() - t0, first, worker,
-                      outputs=outputs, extra={"warnings": warnings})
+                      outputs=outputs, fields=fields)
