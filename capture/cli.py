@@ -264,7 +264,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt as exc:
-        print(f"error: {exc or 'interrupted; nothing was written'}", file=sys.stderr)
+        print(f"error: {str(exc) or 'interrupted; nothing was written'}", file=sys.stderr)
         return 130
 
 
