@@ -123,13 +123,19 @@ def _interrupt_after_first_item(command: list[str], dataset: Path) -> subprocess
     proc = subprocess.Popen([sys.executable, "-m", "capture.cli", *command], env=_env(),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 240
-    while time.monotonic() < deadline and proc.poll() is None:
-        if list((dataset / "items").glob("*/item.json")):
-            break
-        time.sleep(0.2)
-    assert proc.poll() is None, proc.communicate()
-    proc.send_signal(signal.SIGINT)
-    stdout, stderr = proc.communicate(timeout=120)
+    try:
+        while time.monotonic() < deadline and proc.poll() is None:
+            # A finished item: swapped in under its name (not its hidden staging folder).
+            if [p for p in (dataset / "items").glob("*/item.json")
+                    if not p.parent.name.startswith(".")]:
+                break
+            time.sleep(0.2)
+        assert proc.poll() is None, proc.communicate()
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
     return subprocess.CompletedProcess(proc.args, proc.returncode, stdout, stderr)
 
 
