@@ -367,8 +367,6 @@ def mesh_recording(location: str | None, args: argparse.Namespace, progress,
                    frames=None, warn=None) -> ItemOutputs:
     """``--replay`` / ``--live``: fuse the recording (or the captured ``frames``), then mesh
     the cloud. ``warn`` receives each of fusion's warning lines."""
-    if args.truth and not Path(args.truth).is_file():
-        raise CaptureError(f"truth mesh not found: {args.truth}")
     cloud, described, truth = fuse_recording(location, args, progress, frames)
     if hasattr(progress, "close"):
         progress.close()

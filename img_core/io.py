@@ -204,7 +204,7 @@ def atomic_outputs(outdir: str | Path) -> Iterator[Path]:
             yield stage
         except OSError as exc:
             raise OutputError(f"cannot write outputs for {out}: {_reason(exc)}") from None
-        with _held_interrupts():
+        with held_interrupts():
             try:
                 out.mkdir(parents=True, exist_ok=True)
                 items = sorted(stage.iterdir())
@@ -228,8 +228,10 @@ def _reason(exc: OSError) -> str:
 
 
 @contextlib.contextmanager
-def _held_interrupts() -> Iterator[None]:
-    """Hold SIGINT (Ctrl-C) for the block; re-deliver it after, as KeyboardInterrupt.
+def held_interrupts(then_raise: bool = False) -> Iterator[None]:
+    """Hold SIGINT (Ctrl-C) for the block (renames: milliseconds). A Ctrl-C that came meanwhile
+    is raised after it as KeyboardInterrupt when ``then_raise`` (more work follows), else only
+    logged (the outputs are complete: the run is done).
 
     Only in the main thread, where Python's signal handlers run; elsewhere a no-op."""
     if threading.current_thread() is not threading.main_thread():
@@ -241,6 +243,8 @@ def _held_interrupts() -> Iterator[None]:
         yield
     finally:
         signal.signal(signal.SIGINT, previous)
+    if caught and then_raise:
+        raise KeyboardInterrupt
     if caught:
         log.warning("interrupted after the outputs were written")
 

@@ -14,7 +14,6 @@ import hashlib
 import json
 import os
 import shutil
-import signal
 import tempfile
 import time
 from collections.abc import Iterator
@@ -26,26 +25,13 @@ import numpy as np
 from capture.errors import CaptureError
 from img_core.dataset import FACES, ITEMS, MANIFEST, SUMMARY, VERTICES
 from img_core.errors import OutputError
+from img_core.io import held_interrupts
 
 ITEM_FILE = "item.json"
 THUMBNAIL = "thumbnail.png"
 CONTACT_SHEET = "contact_sheet.png"
 ARRAYS = "arrays.npz"
 """Per item: the final mesh's vertices (float32) and faces, for stacking without a PLY reader."""
-
-
-@contextlib.contextmanager
-def held_interrupts() -> Iterator[None]:
-    """Ctrl-C waits until the block is done (renames: milliseconds), then takes effect."""
-    try:
-        old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-    except (AttributeError, ValueError):  # not the main thread, or no pthreads
-        yield
-        return
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 def stage_item(items: Path, name: str, outputs) -> Path:
@@ -121,7 +107,7 @@ class DatasetWriter:
     def _swap_in(self, stage: Path, name: str) -> None:
         target = self.items / name
         old = None
-        with held_interrupts():
+        with held_interrupts(then_raise=True):
             if target.exists():
                 old = Path(tempfile.mkdtemp(prefix=f".{name}.old-", dir=self.items))
                 target.replace(old / name)
@@ -227,7 +213,7 @@ class DatasetWriter:
                 path = self._tmp(SUMMARY)
                 tmp.append((path, self.root / SUMMARY))
                 path.write_text(json.dumps(summary, indent=2) + "\n")
-            with held_interrupts():
+            with held_interrupts(then_raise=True):
                 for source, target in tmp:
                     source.replace(target)
             tmp.clear()
